@@ -30,9 +30,30 @@ TORCH_LIBRARY(m3net, m) {
 
   // ---- sparse convolution ----------------------------------------------------------------
   // (schemas added by the sparse-convolution family)
+  // Neighbour table of a stride-1 convolution: nbr int32 [M, K], nbr[o, k] = row (in the table)
+  // of the voxel at out_coords[o] + dilation * (offset_k - kernel_size // 2), or -1. Offsets k
+  // enumerate (dx, dy, dz) in [0, kernel_size)^3, dz fastest (conv3d's weight order).
+  m.def("kernel_map_neighbors(Tensor table_keys, Tensor table_values, Tensor out_coords, int kernel_size, "
+        "int dilation) -> Tensor");
+  // out[o] = sum over pair rows q with out_idx[q] == o of feats[in_idx[q]] @ weight[k(q)], plus
+  // feats[o] @ weight[identity_offset] when identity_offset >= 0. Pair rows are slots (slot s uses
+  // weight[slot_kernel[s]]) in groups of group_slots[g] slots x group_rows[g] rows; -1 pads.
+  m.def("sparse_conv(Tensor feats, Tensor weight, Tensor in_idx, Tensor out_idx, Tensor slot_kernel, "
+        "int[] group_slots, int[] group_rows, SymInt num_out, int identity_offset, bool deterministic) -> Tensor");
+  m.def("_sparse_conv_backward(Tensor grad_out, Tensor feats, Tensor weight, Tensor in_idx, Tensor out_idx, "
+        "Tensor slot_kernel, int[] group_slots, int[] group_rows, int identity_offset, bool deterministic, "
+        "bool[2] output_mask) -> (Tensor grad_feats, Tensor grad_weight)");
 
   // ---- point-to-pixel projection ---------------------------------------------------------
   // (schemas added by the projection family)
+  // Compact (point, camera) pairs with depth > min_depth inside the image, ordered by (camera,
+  // point): point_index int64 [P], camera_index int64 [P], uv [P, 2] (pixels), depth [P].
+  m.def("project_points(Tensor points, Tensor lidar2img, Tensor image_hw, float min_depth) -> "
+        "(Tensor point_index, Tensor camera_index, Tensor uv, Tensor depth)");
+  // Bilinear sample of feature maps [K, C, h, w] at pixel uv of camera camera_index -> [P, C].
+  m.def("sample_image_features(Tensor features, Tensor camera_index, Tensor uv, Tensor image_hw) -> Tensor");
+  m.def("_sample_image_features_backward(Tensor grad_out, Tensor camera_index, Tensor uv, "
+        "Tensor image_hw, SymInt[] feature_shape) -> Tensor");
 
   // ---- mean-shift clustering -------------------------------------------------------------
   // (schemas added by the mean-shift family)

@@ -12,6 +12,7 @@
 #include "m3net/checks.h"
 #include "m3net/hash.h"
 #include "segments.h"
+#include "voxel.h"
 
 namespace m3net {
 namespace {

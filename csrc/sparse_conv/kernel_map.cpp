@@ -1,0 +1,47 @@
+// Kernel-map building on the CPU: the neighbour table of a stride-1 (submanifold) convolution,
+// probed in the voxel hash table of the input coordinates.
+#include <ATen/ATen.h>
+#include <ATen/Parallel.h>
+#include <ATen/record_function.h>
+#include <torch/library.h>
+
+#include "sparse_conv.h"
+
+namespace m3net {
+namespace {
+
+at::Tensor kernel_map_neighbors_cpu(const at::Tensor& keys_in, const at::Tensor& values_in,
+                                    const at::Tensor& out_coords_in, int64_t kernel_size, int64_t dilation) {
+  RECORD_FUNCTION("m3net::kernel_map", std::vector<c10::IValue>());
+  check_kernel_map_neighbors_inputs(keys_in, values_in, out_coords_in, kernel_size, dilation);
+  const auto keys = keys_in.contiguous(), values = values_in.contiguous();
+  const auto coords = out_coords_in.contiguous();
+  const int64_t n = coords.size(0), volume = kernel_volume(kernel_size), capacity = keys.size(0);
+  auto nbr = at::empty({n, volume}, coords.options().dtype(at::kInt));
+  const int64_t* kp = keys.data_ptr<int64_t>();
+  const int64_t* vp = values.data_ptr<int64_t>();
+  const int32_t* cp = coords.data_ptr<int32_t>();
+  int32_t* np = nbr.data_ptr<int32_t>();
+  const int64_t half = kernel_size / 2;
+  at::parallel_for(0, n, 256, [&](int64_t begin, int64_t end) {
+    for (int64_t o = begin; o < end; ++o) {
+      const int32_t* c = cp + 4 * o;
+      int32_t* row = np + o * volume;
+      for (int64_t k = 0; k < volume; ++k) {
+        const int64_t x = c[1] + dilation * (k / (kernel_size * kernel_size) - half);
+        const int64_t y = c[2] + dilation * ((k / kernel_size) % kernel_size - half);
+        const int64_t z = c[3] + dilation * (k % kernel_size - half);
+        const bool valid = c[0] >= 0 && c[0] <= kBatchMax && coord_in_range(x) && coord_in_range(y) &&
+                           coord_in_range(z);
+        row[k] = valid ? static_cast<int32_t>(table_lookup(kp, vp, capacity, pack_key(c[0], x, y, z))) : -1;
+      }
+    }
+  });
+  return nbr;
+}
+
+}  // namespace
+
+TORCH_LIBRARY_IMPL(m3net, CPU, m) { m.impl("kernel_map_neighbors", &kernel_map_neighbors_cpu); }
+
+}  // namespace m3net

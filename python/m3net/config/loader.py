@@ -1,0 +1,268 @@
+"""YAML configs as data: inheritance through ``_base_``, dotted command-line overrides, strict keys.
+
+A config file is a YAML mapping. ``_base_: name`` (or a list of names) names the file(s) it
+inherits from: a path relative to the file, or a packaged preset (``m3net/configs/<name>.yaml``).
+Children may only *change* keys that a base defines -- a misspelt key is an error that names it --
+unless the key is written with a leading ``+`` (``+my_new_key: 1``), which adds it on purpose.
+Command-line overrides follow the same rule: ``data.voxel_size.nuscenes=0.1`` changes an existing
+key, ``+model.head.extra=3`` adds one. Values are parsed as YAML (``0.1``, ``[1, 2]``, ``null``).
+"""
+from __future__ import annotations
+
+import copy
+import difflib
+from importlib import resources
+from pathlib import Path
+from typing import Any, Iterable, Mapping, Sequence
+
+import yaml
+
+__all__ = [
+    "Config",
+    "ConfigError",
+    "ConfigKeyError",
+    "apply_overrides",
+    "config_from_dict",
+    "list_presets",
+    "load_config",
+    "preset_path",
+    "save_config",
+]
+
+BASE_KEY = "_base_"
+ADD_PREFIX = "+"
+
+
+class ConfigError(ValueError):
+    """A config that cannot be loaded or resolved (bad file, bad value type, cyclic inheritance)."""
+
+
+class ConfigKeyError(ConfigError, KeyError):
+    """A key that the config does not define (carries the dotted key in ``.key``)."""
+
+    def __init__(self, key: str, message: str):
+        super().__init__(message)
+        self.key = key
+
+    def __str__(self) -> str:  # KeyError would quote the message
+        return self.args[0]
+
+
+class Config(dict):
+    """A nested ``dict`` that also allows attribute access (``cfg.train.lr``)."""
+
+    def __init__(self, data: Mapping[str, Any] | None = None):
+        super().__init__()
+        for key, value in (data or {}).items():
+            self[key] = _wrap(value)
+
+    def __getattr__(self, name: str) -> Any:
+        try:
+            return self[name]
+        except KeyError:
+            raise AttributeError(f"config has no key {name!r}") from None
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        self[name] = _wrap(value)
+
+    def __deepcopy__(self, memo: dict) -> "Config":
+        return Config(copy.deepcopy(self.to_dict(), memo))
+
+    def __reduce__(self):  # pickles (DataLoader workers, checkpoints) as a plain dict round trip
+        return (Config, (self.to_dict(),))
+
+    def to_dict(self) -> dict:
+        """A plain nested ``dict``/``list`` copy (what YAML and JSON writers expect)."""
+        return _unwrap(self)
+
+    def get_path(self, dotted: str, default: Any = None) -> Any:
+        """``cfg.get_path("data.voxel_size.nuscenes")``; ``default`` when any part is missing."""
+        node: Any = self
+        for part in dotted.split("."):
+            if not isinstance(node, Mapping) or part not in node:
+                return default
+            node = node[part]
+        return node
+
+
+def _wrap(value: Any) -> Any:
+    if isinstance(value, Config):
+        return value
+    if isinstance(value, Mapping):
+        return Config(value)
+    if isinstance(value, list):
+        return [_wrap(v) for v in value]
+    return value
+
+
+def _unwrap(value: Any) -> Any:
+    if isinstance(value, Mapping):
+        return {k: _unwrap(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_unwrap(v) for v in value]
+    return value
+
+
+# ----------------------------------------------------------------------------------------- presets
+def _presets_dir() -> Path:
+    return Path(str(resources.files("m3net") / "configs"))
+
+
+def list_presets() -> list[str]:
+    """Names of the packaged presets (``m3net/configs/*.yaml`` without the suffix)."""
+    return sorted(p.stem for p in _presets_dir().glob("*.yaml"))
+
+
+def preset_path(name: str) -> Path:
+    """Path of a packaged preset; ``ConfigError`` listing the available ones if it does not exist."""
+    path = _presets_dir() / f"{name}.yaml"
+    if not path.is_file():
+        raise ConfigError(f"unknown config preset {name!r}; available presets: {', '.join(list_presets())}")
+    return path
+
+
+def _resolve_source(source: str | Path, relative_to: Path | None) -> Path:
+    candidate = Path(source).expanduser()
+    if candidate.suffix in (".yaml", ".yml"):
+        if not candidate.is_absolute() and relative_to is not None and (relative_to / candidate).is_file():
+            return relative_to / candidate
+        if candidate.is_file():
+            return candidate
+        raise ConfigError(f"config file not found: {source}")
+    if relative_to is not None and (relative_to / f"{source}.yaml").is_file():
+        return relative_to / f"{source}.yaml"
+    return preset_path(str(source))
+
+
+# ------------------------------------------------------------------------------------------ merging
+def _merge(base: dict, child: Mapping, where: str, strict: bool) -> dict:
+    """Deep-merge ``child`` into a copy of ``base``; mappings merge, everything else replaces."""
+    out = dict(base)
+    for raw_key, value in child.items():
+        key, adding = (raw_key[1:], True) if str(raw_key).startswith(ADD_PREFIX) else (raw_key, False)
+        dotted = f"{where}.{key}" if where else str(key)
+        if strict and not adding and key not in base:
+            raise _unknown_key(dotted, base)
+        if isinstance(value, Mapping) and isinstance(out.get(key), Mapping):
+            out[key] = _merge(out[key], value, dotted, strict)
+        else:
+            # A brand-new mapping may itself contain '+'-keys: normalise them.
+            out[key] = _merge({}, value, dotted, strict=False) if isinstance(value, Mapping) else value
+    return out
+
+
+def _unknown_key(dotted: str, siblings: Mapping) -> ConfigKeyError:
+    leaf = dotted.rsplit(".", 1)[-1]
+    close = difflib.get_close_matches(str(leaf), [str(k) for k in siblings], n=3)
+    parent = dotted.rsplit(".", 1)[0] if "." in dotted else ""
+    hint = f" Did you mean {', '.join(repr(f'{parent}.{c}' if parent else c) for c in close)}?" if close else ""
+    known = ", ".join(sorted(str(k) for k in siblings)) or "(none)"
+    return ConfigKeyError(
+        dotted,
+        f"unknown config key '{dotted}'.{hint} Known keys here: {known}. "
+        f"(Prefix a key with '+' to add a new one on purpose.)",
+    )
+
+
+def _load_file(path: Path, chain: tuple[Path, ...]) -> dict:
+    path = path.resolve()
+    if path in chain:
+        cycle = " -> ".join(p.name for p in (*chain, path))
+        raise ConfigError(f"cyclic config inheritance: {cycle}")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"cannot parse config {path}: {exc}") from exc
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"config {path} must be a YAML mapping, got {type(data).__name__}")
+    bases = data.pop(BASE_KEY, None)
+    if bases is None:
+        return _merge({}, data, "", strict=False)
+    merged: dict = {}
+    for base in [bases] if isinstance(bases, (str, Path)) else bases:
+        merged = _merge(merged, _load_file(_resolve_source(base, path.parent), (*chain, path)), "", strict=False)
+    return _merge(merged, data, "", strict=True)
+
+
+# ---------------------------------------------------------------------------------------- overrides
+def _parse_override(text: str) -> tuple[str, bool, Any]:
+    if "=" not in text:
+        raise ConfigError(f"override {text!r} must look like key.path=value")
+    key, raw = text.split("=", 1)
+    key = key.strip()
+    adding = key.startswith(ADD_PREFIX)
+    key = key.lstrip(ADD_PREFIX)
+    if not key or any(not part for part in key.split(".")):
+        raise ConfigError(f"override {text!r} has an empty key")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else ""
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"cannot parse the value of override {text!r}: {exc}") from exc
+    return key, adding, value
+
+
+def _check_type(dotted: str, old: Any, new: Any) -> None:
+    if old is None or new is None:
+        return
+    numbers = (int, float)
+    if isinstance(old, bool) or isinstance(new, bool):
+        ok = isinstance(old, bool) and isinstance(new, bool)
+    elif isinstance(old, numbers):
+        # A float key accepts an int (lr=1); an int key does not silently take 0.5.
+        ok = isinstance(new, numbers) and (isinstance(old, float) or isinstance(new, int))
+    elif isinstance(old, (list, Mapping)):
+        ok = isinstance(new, type(old) if isinstance(old, list) else Mapping)
+        # A per-dataset mapping such as voxel_size may be replaced by one scalar for every dataset.
+        ok = ok or (isinstance(old, Mapping) and isinstance(new, numbers))
+    else:
+        ok = isinstance(new, type(old))
+    if not ok:
+        raise ConfigError(
+            f"config key '{dotted}' expects a value like {old!r} ({type(old).__name__}), got {new!r} "
+            f"({type(new).__name__})"
+        )
+
+
+def apply_overrides(cfg: Mapping, overrides: Iterable[str]) -> Config:
+    """Return a copy of ``cfg`` with ``key.path=value`` overrides applied (strict keys, checked types)."""
+    data = _unwrap(cfg)
+    for text in overrides:
+        key, adding, value = _parse_override(text)
+        parts = key.split(".")
+        node = data
+        for depth, part in enumerate(parts[:-1]):
+            dotted = ".".join(parts[: depth + 1])
+            if part not in node:
+                if not adding:
+                    raise _unknown_key(dotted, node)
+                node[part] = {}
+            if not isinstance(node[part], dict):
+                raise ConfigKeyError(dotted, f"config key '{dotted}' is a value, not a section; cannot set '{key}'")
+            node = node[part]
+        leaf = parts[-1]
+        if leaf not in node and not adding:
+            raise _unknown_key(key, node)
+        if leaf in node:
+            _check_type(key, node[leaf], value)
+        node[leaf] = value
+    return Config(data)
+
+
+# ------------------------------------------------------------------------------------------- public
+def load_config(source: str | Path, overrides: Sequence[str] = ()) -> Config:
+    """Load a preset name or YAML path, resolve its ``_base_`` chain and apply dotted overrides."""
+    path = _resolve_source(source, None)
+    cfg = apply_overrides(_load_file(path, ()), overrides)
+    cfg.setdefault("experiment", Config())
+    cfg.experiment.setdefault("preset", path.stem)
+    return cfg
+
+
+def config_from_dict(data: Mapping[str, Any], overrides: Sequence[str] = ()) -> Config:
+    """A :class:`Config` from an already-resolved mapping (e.g. the copy stored in a checkpoint)."""
+    return apply_overrides(data, overrides)
+
+
+def save_config(cfg: Mapping, path: str | Path) -> None:
+    """Write the resolved config as YAML (key order kept), so a run can be reproduced from it."""
+    Path(path).write_text(yaml.safe_dump(_unwrap(cfg), sort_keys=False))

@@ -1,0 +1,23 @@
+"""Models: backbones (MinkUNet in minkunet.py, PointMLP), the segmentor, alignment modules.
+
+MinkUNet is imported lazily (``from m3net.models.minkunet import MinkUNet``) so the rest of the
+package works even where the sparse-conv engine is unavailable.
+"""
+from .build import BACKBONES, build_backbone, build_model, build_norm_layer
+from .decoupled_norm import DecoupledBatchNorm, decoupled_norm_layer
+from .point_mlp import PointMLP
+from .segmentor import SegmentationOutput, Segmentor, mask_logits, voxel_majority_labels
+
+__all__ = [
+    "BACKBONES",
+    "DecoupledBatchNorm",
+    "PointMLP",
+    "SegmentationOutput",
+    "Segmentor",
+    "build_backbone",
+    "build_model",
+    "build_norm_layer",
+    "decoupled_norm_layer",
+    "mask_logits",
+    "voxel_majority_labels",
+]

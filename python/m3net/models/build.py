@@ -1,0 +1,70 @@
+"""Build the segmentor described by the ``model`` section of a config."""
+from __future__ import annotations
+
+from typing import Any, Callable, Mapping
+
+import torch
+from torch import nn
+
+from .decoupled_norm import decoupled_norm_layer
+from .point_mlp import PointMLP
+from .segmentor import Segmentor
+
+__all__ = ["BACKBONES", "NORM_TYPES", "build_backbone", "build_model", "build_norm_layer"]
+
+NORM_TYPES = ("batchnorm", "decoupled")
+
+
+def build_norm_layer(norm_cfg: Mapping[str, Any], num_domains: int) -> Callable[[int], nn.Module]:
+    """``norm: {type: batchnorm | decoupled, eps, momentum, sync}`` -> ``norm_layer(C)`` factory."""
+    kind = norm_cfg.get("type", "batchnorm")
+    if kind not in NORM_TYPES:
+        raise ValueError(f"model.norm.type must be one of {NORM_TYPES}, got {kind!r}")
+    return decoupled_norm_layer(
+        num_domains,
+        decoupled=kind == "decoupled",
+        eps=float(norm_cfg.get("eps", 1e-3)),
+        momentum=float(norm_cfg.get("momentum", 0.01)),
+        sync=bool(norm_cfg.get("sync", True)),
+    )
+
+
+def _minkunet(cfg: Mapping[str, Any], norm_layer: Callable[[int], nn.Module]) -> nn.Module:
+    from .minkunet import MinkUNet
+
+    return MinkUNet(
+        in_channels=int(cfg["in_channels"]),
+        channels=tuple(int(c) for c in cfg["channels"]),
+        layers=tuple(int(n) for n in cfg["layers"]),
+        stem_kernel=int(cfg.get("stem_kernel", 5)),
+        norm_layer=norm_layer,
+    )
+
+
+def _point_mlp(cfg: Mapping[str, Any], norm_layer: Callable[[int], nn.Module]) -> nn.Module:
+    return PointMLP(
+        in_channels=int(cfg["in_channels"]),
+        channels=tuple(int(c) for c in cfg["channels"]),
+        global_context=bool(cfg.get("global_context", True)),
+        norm_layer=norm_layer,
+    )
+
+
+BACKBONES: dict[str, Callable[[Mapping[str, Any], Callable[[int], nn.Module]], nn.Module]] = {
+    "minkunet": _minkunet,
+    "point_mlp": _point_mlp,
+}
+
+
+def build_backbone(backbone_cfg: Mapping[str, Any], norm_layer: Callable[[int], nn.Module]) -> nn.Module:
+    name = backbone_cfg.get("name")
+    if name not in BACKBONES:
+        raise ValueError(f"model.backbone.name must be one of {sorted(BACKBONES)}, got {name!r}")
+    return BACKBONES[name](backbone_cfg, norm_layer)
+
+
+def build_model(model_cfg: Mapping[str, Any], class_masks: torch.Tensor) -> Segmentor:
+    """The segmentor of ``model_cfg`` for datasets whose unified-class masks are ``class_masks`` [D, K]."""
+    norm_layer = build_norm_layer(model_cfg.get("norm", {}), num_domains=int(class_masks.shape[0]))
+    backbone = build_backbone(model_cfg["backbone"], norm_layer)
+    return Segmentor(backbone, class_masks, dropout=float(model_cfg.get("head", {}).get("dropout", 0.0)))

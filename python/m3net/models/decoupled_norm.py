@@ -1,0 +1,137 @@
+"""Decoupled (per-dataset) BatchNorm for sparse features, routed per voxel so mixed batches work.
+
+M3Net keeps separate BatchNorm statistics and affine parameters for each dataset. The public
+release needs every batch to come from one dataset; here each voxel is normalised with the
+statistics of *its* dataset (``x.voxel_domain``), computed over the voxels of that dataset in the
+batch, so one batch may mix SemanticKITTI, nuScenes and Waymo scans. In eval mode each dataset
+uses its own running statistics.
+
+With ``num_domains=1`` (or ``decoupled=False``) the module is an ordinary shared BatchNorm: the
+naive-joint baseline uses exactly the same code path.
+
+Distributed training: with ``sync=True`` the per-domain sums are all-reduced over the process group
+(a differentiable all-reduce, like ``nn.SyncBatchNorm``), so every rank normalises with the global
+batch statistics and keeps identical running statistics. With ``sync=False`` each rank uses its
+local statistics and the running buffers drift apart; rank 0's copy is what gets checkpointed.
+"""
+from __future__ import annotations
+
+from functools import partial
+from typing import Any, Callable
+
+import torch
+import torch.distributed as dist
+from torch import Tensor, nn
+
+__all__ = ["DecoupledBatchNorm", "decoupled_norm_layer"]
+
+
+def _distributed_sum(stats: Tensor) -> Tensor:
+    if dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
+        from torch.distributed.nn.functional import all_reduce
+
+        return all_reduce(stats)
+    return stats
+
+
+class DecoupledBatchNorm(nn.Module):
+    """BatchNorm over ``[M, C]`` voxel features with one set of statistics/affine per domain.
+
+    Args:
+        num_features: channels C.
+        num_domains: datasets D (domain ids in ``x.voxel_domain`` must lie in ``[0, D)``).
+        eps, momentum: as in ``nn.BatchNorm1d`` (defaults follow the M3Net release: 1e-3, 0.01).
+        decoupled: ``False`` ignores the domains and shares one set (plain BatchNorm).
+        sync: all-reduce the statistics across ``torch.distributed`` ranks in training.
+
+    ``forward`` accepts a SparseTensor (reads ``.feats`` / ``.voxel_domain``, returns
+    ``x.replace_feats(...)``) so it can be MinkUNet's ``norm_layer``; :meth:`normalize` takes
+    plain tensors.
+    """
+
+    def __init__(
+        self,
+        num_features: int,
+        num_domains: int = 1,
+        eps: float = 1e-3,
+        momentum: float = 0.01,
+        decoupled: bool = True,
+        sync: bool = True,
+    ):
+        super().__init__()
+        self.num_features = int(num_features)
+        self.num_domains = int(num_domains) if decoupled else 1
+        self.eps = float(eps)
+        self.momentum = float(momentum)
+        self.sync = bool(sync)
+        shape = (self.num_domains, self.num_features)
+        self.weight = nn.Parameter(torch.ones(shape))
+        self.bias = nn.Parameter(torch.zeros(shape))
+        self.register_buffer("running_mean", torch.zeros(shape))
+        self.register_buffer("running_var", torch.ones(shape))
+        self.register_buffer("num_batches_tracked", torch.zeros(self.num_domains, dtype=torch.long))
+
+    def extra_repr(self) -> str:
+        return f"{self.num_features}, domains={self.num_domains}, eps={self.eps}, momentum={self.momentum}, sync={self.sync}"
+
+    def forward(self, x: Any) -> Any:
+        domain = getattr(x, "voxel_domain", None)
+        return x.replace_feats(self.normalize(x.feats, domain))
+
+    def normalize(self, feats: Tensor, domain: Tensor | None = None) -> Tensor:
+        """Normalise ``feats [M, C]``; ``domain [M]`` int64 picks each row's statistics (None: 0)."""
+        if feats.dim() != 2 or feats.shape[1] != self.num_features:
+            raise ValueError(f"DecoupledBatchNorm({self.num_features}) got features of shape {tuple(feats.shape)}")
+        if self.num_domains == 1 or domain is None:
+            domain = torch.zeros(feats.shape[0], dtype=torch.long, device=feats.device)
+        else:
+            domain = domain.to(device=feats.device, dtype=torch.long)
+        x = feats.float()
+        if self.training:
+            mean, var = self._batch_statistics(x, domain)
+        else:
+            mean, var = self.running_mean, self.running_var
+        scale = self.weight * torch.rsqrt(var + self.eps)
+        shift = self.bias - mean * scale
+        return (x * scale.index_select(0, domain) + shift.index_select(0, domain)).to(feats.dtype)
+
+    def _batch_statistics(self, x: Tensor, domain: Tensor) -> tuple[Tensor, Tensor]:
+        """Per-domain mean and biased variance (two passes for accuracy); updates running stats."""
+        num_domains, channels = self.num_domains, self.num_features
+        ones = torch.ones(x.shape[0], 1, dtype=x.dtype, device=x.device)
+        sums = torch.zeros(num_domains, channels + 1, dtype=x.dtype, device=x.device)
+        sums = sums.index_add(0, domain, torch.cat([x, ones], dim=1))
+        if self.sync:
+            sums = _distributed_sum(sums)
+        count = sums[:, channels:]
+        mean = sums[:, :channels] / count.clamp(min=1)
+        centered = x - mean.index_select(0, domain)
+        sq = torch.zeros(num_domains, channels, dtype=x.dtype, device=x.device).index_add(0, domain, centered * centered)
+        if self.sync:
+            sq = _distributed_sum(sq)
+        var = sq / count.clamp(min=1)
+        self._update_running(mean.detach(), var.detach(), count.detach().squeeze(1))
+        present = (count > 0).expand_as(mean)
+        # Domains absent from the batch fall back to running stats (their rows are not used anyway).
+        mean = torch.where(present, mean, self.running_mean)
+        var = torch.where(present, var, self.running_var)
+        return mean, var
+
+    @torch.no_grad()
+    def _update_running(self, mean: Tensor, var: Tensor, count: Tensor) -> None:
+        present = count > 0
+        if not bool(present.any()):
+            return
+        unbiased = var * (count / (count - 1).clamp(min=1)).unsqueeze(1)
+        m = self.momentum
+        rows = present.nonzero().squeeze(1)
+        self.running_mean[rows] = (1 - m) * self.running_mean[rows] + m * mean[rows]
+        self.running_var[rows] = (1 - m) * self.running_var[rows] + m * unbiased[rows]
+        self.num_batches_tracked[rows] += 1
+
+
+def decoupled_norm_layer(
+    num_domains: int, decoupled: bool = True, eps: float = 1e-3, momentum: float = 0.01, sync: bool = True
+) -> Callable[[int], DecoupledBatchNorm]:
+    """A ``norm_layer(channels)`` factory for MinkUNet / PointMLP."""
+    return partial(DecoupledBatchNorm, num_domains=num_domains, decoupled=decoupled, eps=eps, momentum=momentum, sync=sync)

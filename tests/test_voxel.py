@@ -1,0 +1,277 @@
+"""Voxel-hashing family: voxelize, hash table, segment reductions, gather."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import m3net
+from m3net.ops import reference
+from conftest import CUDA, realdata_path
+
+ops = m3net.ops
+
+
+def sample_inputs(device: str):
+    """(name, points, batch, voxel_size [B, 3]) cases shared by every voxelize test."""
+    g = torch.Generator().manual_seed(0)
+
+    def rand(*shape):
+        return torch.rand(*shape, generator=g)
+
+    pts = (rand(2000, 4) - 0.5) * 20
+    yield "random", pts, torch.zeros(2000, dtype=torch.long), torch.tensor([[0.5, 0.5, 0.5]])
+    dup = torch.tensor([[0.1, 0.1, 0.1], [0.2, 0.3, 0.4], [0.9, 0.9, 0.9], [-0.1, 0.0, 0.0]]).repeat(50, 1)
+    yield "duplicates", dup, torch.zeros(200, dtype=torch.long), torch.tensor([[1.0, 1.0, 1.0]])
+    yield "single", torch.tensor([[-3.7, 2.2, -0.01]]), torch.zeros(1, dtype=torch.long), torch.tensor([[0.1, 0.1, 0.1]])
+    neg = -rand(500, 3) * 5 - 0.001
+    yield "negative", neg, torch.zeros(500, dtype=torch.long), torch.tensor([[0.25, 0.25, 0.25]])
+    wide = (rand(800, 8) - 0.5) * 10
+    yield "non_contiguous", wide[:, ::2], torch.zeros(800, dtype=torch.long), torch.tensor([[0.3, 0.3, 0.3]])
+    mixed = (rand(3000, 3) - 0.5) * 8
+    batch = torch.randint(0, 3, (3000,), generator=g)
+    sizes = torch.tensor([[0.05, 0.05, 0.05], [0.1, 0.1, 0.1], [0.2, 0.1, 0.05]])
+    yield "mixed_voxel_sizes", mixed, batch, sizes
+    yield "float64_anisotropic", mixed.double(), batch, sizes.double()
+
+
+def _on(device, *tensors):
+    return [t.to(device) for t in tensors]
+
+
+def _check_against_reference(points, batch, voxel_size):
+    coords, p2v, counts = torch.ops.m3net.voxelize(points, batch, voxel_size)
+    ref_coords, ref_p2v, ref_counts = reference.voxelize_reference(points.cpu(), batch.cpu(), voxel_size.cpu())
+    assert coords.dtype == torch.int32 and p2v.dtype == torch.long and counts.dtype == torch.long
+    torch.testing.assert_close(coords.cpu(), ref_coords, rtol=0, atol=0)
+    torch.testing.assert_close(p2v.cpu(), ref_p2v, rtol=0, atol=0)
+    torch.testing.assert_close(counts.cpu(), ref_counts, rtol=0, atol=0)
+    assert int(counts.sum()) == points.shape[0]
+
+
+@pytest.mark.parametrize("case", [c[0] for c in sample_inputs("cpu")])
+def test_voxelize_matches_reference(case, device):
+    name, points, batch, voxel_size = next(c for c in sample_inputs("cpu") if c[0] == case)
+    _check_against_reference(*_on(device, points, batch, voxel_size))
+
+
+@pytest.mark.parametrize(
+    "fixture", ["kitti_object_vis/data/object/training/velodyne/000000.bin", "spvnas/assets/000000.bin"]
+)
+def test_voxelize_real_scans(fixture, device):
+    raw = np.fromfile(realdata_path(fixture), dtype=np.float32).reshape(-1, 4)
+    points = torch.from_numpy(raw)
+    batch = torch.zeros(points.shape[0], dtype=torch.long)
+    _check_against_reference(*_on(device, points, batch, torch.tensor([[0.05, 0.05, 0.05]])))
+
+
+def test_voxelize_wrapper_voxel_size_forms():
+    points = (torch.rand(400, 3) - 0.5) * 4
+    batch = torch.cat([torch.zeros(200, dtype=torch.long), torch.ones(200, dtype=torch.long)])
+    full = ops.voxelize(points, batch, torch.tensor([[0.1] * 3, [0.2] * 3]))
+    per_sample = ops.voxelize(points, batch, torch.tensor([0.1, 0.2]))
+    for a, b in zip(full, per_sample):
+        assert torch.equal(a, b)
+    scalar = ops.voxelize(points, batch, 0.1)
+    triple = ops.voxelize(points, batch, (0.1, 0.1, 0.1))
+    for a, b in zip(scalar, triple):
+        assert torch.equal(a, b)
+    # Output sorted lexicographically by (b, x, y, z).
+    c = scalar[0].long()
+    key = ((c[:, 0] * 65536 + c[:, 1] + 32768) * 65536 + c[:, 2] + 32768) * 65536 + c[:, 3] + 32768
+    assert bool((key[1:] > key[:-1]).all())
+
+
+def test_voxelize_empty(device):
+    coords, p2v, counts = ops.voxelize(torch.empty(0, 4, device=device), None, 0.1)
+    assert coords.shape == (0, 4) and p2v.shape == (0,) and counts.shape == (0,)
+
+
+@pytest.mark.parametrize(
+    "mutate, error, match",
+    [
+        (lambda p, b, v: (p.index_fill(0, torch.tensor([7]), float("nan")), b, v), ValueError, "point 7 has a non-finite"),
+        (lambda p, b, v: (p.index_fill(0, torch.tensor([3]), float("inf")), b, v), ValueError, "point 3 has a non-finite"),
+        (lambda p, b, v: (p * 1e5, b, v), ValueError, "outside the voxel index range"),
+        (lambda p, b, v: (p, b, torch.zeros(1, 3)), ValueError, "positive finite"),
+        (lambda p, b, v: (p, b, -v), ValueError, "positive finite"),
+        (lambda p, b, v: (p, b.index_fill(0, torch.tensor([5]), 2), torch.cat([v, v])), ValueError, "point 5 has batch index 2"),
+        (lambda p, b, v: (p, b.index_fill(0, torch.tensor([5]), -1), v), ValueError, "point 5 has batch index -1"),
+        (lambda p, b, v: (p.int(), b, v), ValueError, "float32 or float64"),
+        (lambda p, b, v: (p[:, :2], b, v), ValueError, r"\[N, >=3\]"),
+        (lambda p, b, v: (p, b.int(), v), ValueError, "`batch` must be Long"),
+        (lambda p, b, v: (p, b[:-1], v), ValueError, "entries but `points` has"),
+        (lambda p, b, v: (p, b, v.view(3)), ValueError, r"must be \[B, 3\]"),
+    ],
+)
+def test_voxelize_bad_inputs(mutate, error, match, device):
+    points = torch.rand(20, 3) * 4
+    batch = torch.zeros(20, dtype=torch.long)
+    voxel_size = torch.tensor([[0.1, 0.1, 0.1]])
+    p, b, v = _on(device, *mutate(points, batch, voxel_size))
+    with pytest.raises(error, match=match):
+        torch.ops.m3net.voxelize(p, b, v)
+
+
+@CUDA
+def test_voxelize_mixed_devices():
+    with pytest.raises(ValueError, match="same device"):
+        torch.ops.m3net.voxelize(torch.rand(5, 3, device="cuda"), torch.zeros(5, dtype=torch.long), torch.ones(1, 3))
+
+
+@CUDA
+@pytest.mark.parametrize("case", [c[0] for c in sample_inputs("cpu")])
+def test_voxelize_cpu_cuda_agree(case):
+    _, points, batch, voxel_size = next(c for c in sample_inputs("cpu") if c[0] == case)
+    cpu = torch.ops.m3net.voxelize(points, batch, voxel_size)
+    gpu = torch.ops.m3net.voxelize(*_on("cuda", points, batch, voxel_size))
+    for a, b in zip(cpu, gpu):
+        assert torch.equal(a, b.cpu())
+
+
+def test_voxelize_opcheck(device):
+    for _, points, batch, voxel_size in sample_inputs(device):
+        torch.library.opcheck(torch.ops.m3net.voxelize.default, tuple(_on(device, points, batch, voxel_size)))
+
+
+# ---- hash table -------------------------------------------------------------------------------
+
+
+def _unique_coords(n: int, seed: int = 0) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    coords = torch.cat([torch.randint(0, 4, (n, 1), generator=g), torch.randint(-300, 300, (n, 3), generator=g)], 1)
+    return torch.unique(coords, dim=0)[torch.randperm(n, generator=g)[: n // 2].sort().values].int()
+
+
+def test_hash_build_and_query(device):
+    coords = _unique_coords(4000).to(device)
+    table = ops.hash_build(coords)
+    assert table.keys.numel() >= 2 * coords.shape[0]
+    rows = table.query(coords)
+    assert torch.equal(rows.cpu(), torch.arange(coords.shape[0]))
+    # Shift by one voxel: found exactly when the shifted coordinate is itself present.
+    shifted = coords.clone()
+    shifted[:, 1] += 1
+    present = {tuple(r) for r in coords.cpu().tolist()}
+    expected = torch.tensor([coords.cpu().tolist().index(list(r)) if tuple(r) in present else -1 for r in shifted.cpu().tolist()])
+    assert torch.equal(table.query(shifted).cpu(), expected)
+    # Out-of-key-range queries are simply absent.
+    far = torch.tensor([[0, 40000, 0, 0], [-1, 0, 0, 0]], dtype=torch.int32, device=device)
+    assert table.query(far).tolist() == [-1, -1]
+
+
+def test_hash_bad_inputs(device):
+    coords = torch.tensor([[0, 1, 2, 3], [0, 1, 2, 3]], dtype=torch.int32, device=device)
+    with pytest.raises(ValueError, match="appears more than once"):
+        ops.hash_build(coords)
+    with pytest.raises(ValueError, match="must be Int"):
+        ops.hash_build(coords.long())
+    with pytest.raises(ValueError, match="outside the key range"):
+        ops.hash_build(torch.tensor([[-1, 0, 0, 0]], dtype=torch.int32, device=device))
+
+
+def test_hash_empty_and_opcheck(device):
+    table = ops.hash_build(torch.empty(0, 4, dtype=torch.int32, device=device))
+    assert table.query(torch.zeros(3, 4, dtype=torch.int32, device=device)).tolist() == [-1, -1, -1]
+    coords = _unique_coords(500).to(device)
+    torch.library.opcheck(torch.ops.m3net.hash_build.default, (coords,))
+    keys, values = torch.ops.m3net.hash_build(coords)
+    torch.library.opcheck(torch.ops.m3net.hash_query.default, (keys, values, coords))
+
+
+@CUDA
+def test_hash_cpu_cuda_agree():
+    coords = _unique_coords(3000)
+    cpu_keys, cpu_vals = torch.ops.m3net.hash_build(coords)
+    gpu_keys, gpu_vals = torch.ops.m3net.hash_build(coords.cuda())
+    queries = coords.clone()
+    queries[::3, 2] -= 1
+    assert torch.equal(
+        torch.ops.m3net.hash_query(cpu_keys, cpu_vals, queries),
+        torch.ops.m3net.hash_query(gpu_keys, gpu_vals, queries.cuda()).cpu(),
+    )
+
+
+# ---- point <-> voxel features -----------------------------------------------------------------
+
+
+def reduce_inputs(device: str, dtype=torch.float32):
+    g = torch.Generator().manual_seed(1)
+    for n, c, s in [(300, 5, 40), (50, 1, 60), (1, 3, 1), (1000, 64, 10)]:
+        src = torch.randn(n, c, generator=g, dtype=dtype)
+        index = torch.randint(0, s, (n,), generator=g)
+        yield src.to(device), index.to(device), s
+
+
+@pytest.mark.parametrize("reduce", ["sum", "mean", "max"])
+def test_segment_reduce_matches_reference(reduce, device):
+    for src, index, s in reduce_inputs(device):
+        out = ops.segment_reduce(src, index, s, reduce)
+        ref = reference.segment_reduce_reference(src.cpu(), index.cpu(), s, reduce)
+        torch.testing.assert_close(out.cpu(), ref, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("reduce", ["sum", "mean", "max"])
+def test_segment_reduce_opcheck_and_gradcheck(reduce, device):
+    for src, index, s in reduce_inputs(device, torch.float64):
+        torch.library.opcheck(torch.ops.m3net.segment_reduce.default, (src, index, s, reduce))
+        if src.numel() > 2000:  # gradcheck is O(numel^2): the small cases cover the formula
+            continue
+        src = src.detach().requires_grad_()
+        torch.autograd.gradcheck(lambda x: ops.segment_reduce(x, index, s, reduce), (src,))
+
+
+def test_gather_rows(device):
+    for src, index, s in reduce_inputs(device, torch.float64):
+        voxel_feats = torch.randn(s, src.shape[1], dtype=torch.float64, device=device)
+        out = ops.unpool_to_points(voxel_feats, index)
+        torch.testing.assert_close(out, reference.gather_rows_reference(voxel_feats, index))
+        torch.library.opcheck(torch.ops.m3net.gather_rows.default, (voxel_feats, index))
+        if voxel_feats.numel() <= 2000:
+            torch.autograd.gradcheck(lambda v: ops.gather_rows(v, index), (voxel_feats.requires_grad_(),))
+
+
+def test_pool_roundtrip_on_voxelized_points(device):
+    points = (torch.rand(5000, 4, device=device) - 0.5) * 10
+    coords, p2v, counts = ops.voxelize(points, None, 0.5)
+    feats = points[:, 3:].contiguous().requires_grad_()
+    pooled = ops.pool_to_voxels(feats, p2v, coords.shape[0], "mean")
+    back = ops.unpool_to_points(pooled, p2v)
+    back.sum().backward()
+    # d/dfeat_i of sum_j mean(voxel(j)) = 1 for every point: each voxel's mean appears count times.
+    torch.testing.assert_close(feats.grad, torch.ones_like(feats))
+    torch.testing.assert_close(pooled.squeeze(1) * counts, ops.segment_reduce(feats.detach(), p2v, coords.shape[0], "sum").squeeze(1))
+
+
+def test_reduce_bad_inputs():
+    src = torch.randn(4, 2)
+    with pytest.raises(ValueError, match=r"values must lie in \[0, 3\)"):
+        ops.segment_reduce(src, torch.tensor([0, 1, 2, 3]), 3)
+    with pytest.raises(ValueError, match="'sum', 'mean' or 'max'"):
+        ops.segment_reduce(src, torch.tensor([0, 1, 2, 2]), 3, "median")
+    with pytest.raises(ValueError, match="entries but `src` has"):
+        ops.segment_reduce(src, torch.tensor([0, 1]), 3)
+    with pytest.raises(ValueError, match=r"values must lie in \[0, 4\)"):
+        ops.gather_rows(src, torch.tensor([4]))
+
+
+@CUDA
+@pytest.mark.parametrize("reduce", ["sum", "mean", "max"])
+def test_segment_reduce_cpu_cuda_agree(reduce):
+    for src, index, s in reduce_inputs("cpu"):
+        cpu = torch.ops.m3net.segment_reduce(src, index, s, reduce)
+        gpu = torch.ops.m3net.segment_reduce(src.cuda(), index.cuda(), s, reduce)
+        torch.testing.assert_close(gpu[0].cpu(), cpu[0], rtol=1e-4, atol=1e-5)
+        assert torch.equal(gpu[1].cpu(), cpu[1])
+
+
+def test_torch_compile_fullgraph_smoke():
+    def voxel_mean_features(points):
+        coords, p2v, counts = ops.voxelize(points, None, 0.5)
+        pooled = ops.pool_to_voxels(points[:, 3:], p2v, coords.shape[0], "mean")
+        return ops.unpool_to_points(pooled, p2v)
+
+    points = (torch.rand(1000, 4) - 0.5) * 10
+    with torch._dynamo.config.patch(capture_dynamic_output_shape_ops=True):
+        compiled = torch.compile(voxel_mean_features, fullgraph=True, backend="aot_eager")
+        torch.testing.assert_close(compiled(points), voxel_mean_features(points))

@@ -193,7 +193,8 @@ std::tuple<at::Tensor, at::Tensor> sparse_conv_backward(
   const bool has_pairs = layout.num_rows > 0 && in_channels > 0 && weight.size(2) > 0;
   const auto gathered_grad = has_pairs ? gather(kernels, grad_out, out_idx) : at::Tensor();
 
-  at::Tensor grad_feats, grad_weight;
+  // Outputs not asked for come back as empty [0] tensors (a schema `Tensor` is never None).
+  at::Tensor grad_feats = at::empty({0}, feats.options()), grad_weight = at::empty({0}, weight.options());
   if (output_mask[0]) {
     auto acc = identity_term(grad_out, identity_offset >= 0 ? weight.select(0, identity_offset) : at::Tensor(),
                              num_in, in_channels, /*transpose_weight=*/true, acc_dtype);

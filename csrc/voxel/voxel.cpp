@@ -7,6 +7,8 @@
 #include <atomic>
 #include <cmath>
 #include <cstring>
+#include <algorithm>
+#include <memory>
 #include <vector>
 
 #include "m3net/checks.h"
@@ -37,43 +39,6 @@ void for_each_chunk(int64_t n, int64_t num_chunks, const F& fn) {
   });
 }
 
-// Stable parallel LSD radix sort of (key, payload) pairs on the low `bits` bits of the keys.
-void radix_sort_pairs(std::vector<uint64_t>& keys, std::vector<uint32_t>& payload, int bits,
-                      int64_t num_chunks) {
-  constexpr int kDigitBits = 11;
-  constexpr int64_t kBuckets = int64_t(1) << kDigitBits;
-  const int64_t n = static_cast<int64_t>(keys.size());
-  std::vector<uint64_t> keys_tmp(n);
-  std::vector<uint32_t> payload_tmp(n);
-  std::vector<int64_t> hist(num_chunks * kBuckets);
-  for (int shift = 0; shift < bits; shift += kDigitBits) {
-    std::fill(hist.begin(), hist.end(), 0);
-    for_each_chunk(n, num_chunks, [&](int64_t c, int64_t b, int64_t e) {
-      int64_t* h = hist.data() + c * kBuckets;
-      for (int64_t i = b; i < e; ++i) ++h[(keys[i] >> shift) & (kBuckets - 1)];
-    });
-    // Exclusive scan in (digit, chunk) order: chunk c's digit-d rows follow chunk c-1's.
-    int64_t running = 0;
-    for (int64_t d = 0; d < kBuckets; ++d) {
-      for (int64_t c = 0; c < num_chunks; ++c) {
-        const int64_t count = hist[c * kBuckets + d];
-        hist[c * kBuckets + d] = running;
-        running += count;
-      }
-    }
-    for_each_chunk(n, num_chunks, [&](int64_t c, int64_t b, int64_t e) {
-      int64_t* h = hist.data() + c * kBuckets;
-      for (int64_t i = b; i < e; ++i) {
-        const int64_t pos = h[(keys[i] >> shift) & (kBuckets - 1)]++;
-        keys_tmp[pos] = keys[i];
-        payload_tmp[pos] = payload[i];
-      }
-    });
-    keys.swap(keys_tmp);
-    payload.swap(payload_tmp);
-  }
-}
-
 int64_t pick_num_chunks(int64_t n) {
   constexpr int64_t kMinRowsPerChunk = 16384;
   return std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), n / kMinRowsPerChunk));
@@ -93,8 +58,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> voxelize_cpu_impl(const at::Tenso
   const auto bat = batch.accessor<int64_t, 1>();
 
   // Pass 1: integer voxel index of every point, with the first offending point per error kind.
-  std::vector<int32_t> cell(3 * n);
-  std::vector<int64_t> sample(n);
+  std::unique_ptr<int32_t[]> cell(new int32_t[3 * n]);
+  std::unique_ptr<int64_t[]> sample(new int64_t[n]);
   std::atomic<int64_t> first_nonfinite{n}, first_overflow{n}, first_bad_batch{n};
   const int64_t num_chunks = pick_num_chunks(n);
   std::vector<int64_t> lo(num_chunks * 4, INT64_MAX), hi(num_chunks * 4, INT64_MIN);
@@ -110,18 +75,18 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> voxelize_cpu_impl(const at::Tenso
       sample[i] = b;
       clo[0] = std::min(clo[0], b);
       chi[0] = std::max(chi[0], b);
+      const double* row_size = vs_ptr + 3 * (shared_size ? 0 : b);
       for (int d = 0; d < 3; ++d) {
         const double p = static_cast<double>(pts[i][d]);
-        if (!std::isfinite(p)) {
-          atomic_min(first_nonfinite, i);
+        // Division (not a reciprocal multiply) so the index equals floor(p / size) exactly. The one
+        // range test also rejects NaN/inf; which of the two it was is sorted out off the hot path.
+        const double q = p / row_size[d];
+        if (!(q >= static_cast<double>(kCoordMin) && q < static_cast<double>(kCoordMax + 1))) {
+          atomic_min(std::isfinite(p) ? first_overflow : first_nonfinite, i);
           break;
         }
-        const double v = std::floor(p / vs_ptr[3 * (shared_size ? 0 : b) + d]);
-        if (!(v >= kCoordMin && v <= kCoordMax)) {
-          atomic_min(first_overflow, i);
-          break;
-        }
-        const int64_t iv = static_cast<int64_t>(v);
+        int64_t iv = static_cast<int64_t>(q);  // truncation, then fix up negatives: floor without libm
+        iv -= static_cast<double>(iv) > q;
         cell[3 * i + d] = static_cast<int32_t>(iv);
         clo[d + 1] = std::min(clo[d + 1], iv);
         chi[d + 1] = std::max(chi[d + 1], iv);
@@ -149,7 +114,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> voxelize_cpu_impl(const at::Tenso
   }
 
   // Pass 2: a dense mixed-radix key per point -- the same (b, x, y, z) order in as few bits as
-  // the scan's extent needs, so the radix sort makes few passes.
+  // the scan's extent needs -- and, per chunk, a histogram of the key's top digit.
   int64_t mn[4], range[4];
   for (int d = 0; d < 4; ++d) {
     int64_t l = INT64_MAX, h = INT64_MIN;
@@ -163,48 +128,83 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> voxelize_cpu_impl(const at::Tenso
   const uint64_t total = static_cast<uint64_t>(range[0]) * range[1] * range[2] * range[3];
   int bits = 0;
   while (bits < 64 && (uint64_t(1) << bits) < total) ++bits;
-  std::vector<uint64_t> keys(n);
-  std::vector<uint32_t> order(n);
-  for_each_chunk(n, num_chunks, [&](int64_t, int64_t begin, int64_t end) {
+  constexpr int kTopBits = 12;
+  constexpr int64_t kBuckets = int64_t(1) << kTopBits;
+  const int shift = std::max(0, bits - kTopBits);
+  std::unique_ptr<uint64_t[]> keys(new uint64_t[n]);
+  std::vector<int64_t> offset(num_chunks * kBuckets, 0);
+  for_each_chunk(n, num_chunks, [&](int64_t c, int64_t begin, int64_t end) {
+    int64_t* h = offset.data() + c * kBuckets;
     for (int64_t i = begin; i < end; ++i) {
       uint64_t k = static_cast<uint64_t>(sample[i] - mn[0]);
       for (int d = 0; d < 3; ++d) k = k * range[d + 1] + static_cast<uint64_t>(cell[3 * i + d] - mn[d + 1]);
       keys[i] = k;
-      order[i] = static_cast<uint32_t>(i);
+      ++h[k >> shift];
     }
   });
-  radix_sort_pairs(keys, order, bits, num_chunks);
+  // Bucket start positions; chunk c's rows of bucket d follow chunk c-1's (a stable partition).
+  std::vector<int64_t> bucket_begin(kBuckets + 1, 0);
+  {
+    int64_t running = 0;
+    for (int64_t d = 0; d < kBuckets; ++d) {
+      bucket_begin[d] = running;
+      for (int64_t c = 0; c < num_chunks; ++c) {
+        const int64_t count = offset[c * kBuckets + d];
+        offset[c * kBuckets + d] = running;
+        running += count;
+      }
+    }
+    bucket_begin[kBuckets] = running;
+  }
 
-  // Pass 3: voxel id = number of distinct keys before a row; per-chunk head counts, then a scan.
-  std::vector<int64_t> heads_before(num_chunks + 1, 0);
+  // Pass 3: partition by top digit, then sort each (small, cache-resident) bucket on its own.
+  struct KeyIndex {
+    uint64_t key;
+    uint32_t index;
+  };
+  std::unique_ptr<KeyIndex[]> sorted(new KeyIndex[n]);
   for_each_chunk(n, num_chunks, [&](int64_t c, int64_t begin, int64_t end) {
-    int64_t count = 0;
-    for (int64_t i = begin; i < end; ++i) count += (i == 0 || keys[i] != keys[i - 1]);
-    heads_before[c + 1] = count;
+    int64_t* o = offset.data() + c * kBuckets;
+    for (int64_t i = begin; i < end; ++i) sorted[o[keys[i] >> shift]++] = {keys[i], static_cast<uint32_t>(i)};
   });
-  for (int64_t c = 0; c < num_chunks; ++c) heads_before[c + 1] += heads_before[c];
-  const int64_t m = heads_before[num_chunks];
+  // Ties (points of one voxel) may land in any order: every output below is order-independent
+  // within a voxel, so the result stays deterministic.
+  std::vector<int64_t> bucket_voxels(kBuckets + 1, 0);
+  at::parallel_for(0, kBuckets, 64, [&](int64_t db, int64_t de) {
+    for (int64_t d = db; d < de; ++d) {
+      KeyIndex* b = sorted.get() + bucket_begin[d];
+      KeyIndex* e = sorted.get() + bucket_begin[d + 1];
+      std::sort(b, e, [](const KeyIndex& x, const KeyIndex& y) { return x.key < y.key; });
+      int64_t heads = 0;
+      for (KeyIndex* it = b; it < e; ++it) heads += (it == b || it->key != (it - 1)->key);
+      bucket_voxels[d + 1] = heads;
+    }
+  });
+  for (int64_t d = 0; d < kBuckets; ++d) bucket_voxels[d + 1] += bucket_voxels[d];
+  const int64_t m = bucket_voxels[kBuckets];
 
+  // Pass 4: outputs. Voxel ids count distinct keys before a row (buckets never share a key).
   auto coords = at::empty({m, 4}, points.options().dtype(at::kInt));
   auto point2voxel = at::empty({n}, points.options().dtype(at::kLong));
   auto counts = at::empty({m}, points.options().dtype(at::kLong));
   int32_t* coords_ptr = coords.data_ptr<int32_t>();
   int64_t* p2v_ptr = point2voxel.data_ptr<int64_t>();
   int64_t* counts_ptr = counts.data_ptr<int64_t>();
-  for_each_chunk(n, num_chunks, [&](int64_t c, int64_t begin, int64_t end) {
-    int64_t vid = heads_before[c] - 1;
-    for (int64_t i = begin; i < end; ++i) {
-      if (i == 0 || keys[i] != keys[i - 1]) {
-        ++vid;
-        // Decode from a member point's cell (cheaper than undoing the mixed radix).
-        const uint32_t p = order[i];
-        coords_ptr[4 * vid] = static_cast<int32_t>(sample[p]);
-        for (int d = 0; d < 3; ++d) coords_ptr[4 * vid + 1 + d] = cell[3 * p + d];
-        int64_t j = i + 1;
-        while (j < n && keys[j] == keys[i]) ++j;
-        counts_ptr[vid] = j - i;
+  at::parallel_for(0, kBuckets, 64, [&](int64_t db, int64_t de) {
+    for (int64_t d = db; d < de; ++d) {
+      int64_t vid = bucket_voxels[d] - 1;
+      const int64_t b = bucket_begin[d], e = bucket_begin[d + 1];
+      for (int64_t i = b; i < e; ++i) {
+        const uint32_t p = sorted[i].index;
+        if (i == b || sorted[i].key != sorted[i - 1].key) {
+          ++vid;
+          coords_ptr[4 * vid] = static_cast<int32_t>(sample[p]);
+          for (int d3 = 0; d3 < 3; ++d3) coords_ptr[4 * vid + 1 + d3] = cell[3 * p + d3];
+          counts_ptr[vid] = 0;
+        }
+        ++counts_ptr[vid];
+        p2v_ptr[p] = vid;
       }
-      p2v_ptr[order[i]] = vid;
     }
   });
   return {coords, point2voxel, counts};

@@ -1,0 +1,53 @@
+#!/usr/bin/env bash
+# One GPU-machine session: build m3net with CUDA, run the CUDA tests, run the benchmarks, and leave
+# logs + JSON under $OUT. Used through the device tool; prints a short summary last.
+#   TESTS   pytest targets (default: tests)      BENCHES  benchmark scripts to run (space separated)
+#   Carried folders: .device/fixtures (../shared test data), .device/wheels (pytest etc.),
+#   optionally .device/spconv_a + .device/spconv_b (split spconv wheel), see benchmarks/RESULTS.md.
+set -uo pipefail
+export PYTHONUNBUFFERED=1
+OUT=${OUT:-/tmp/m3net-out}
+mkdir -p "$OUT"
+log() { echo "[gpu] $*" | tee -a "$OUT/summary.txt"; }
+log "$(date -u +%F' '%T) $(nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader)"
+log "python $(python3 --version 2>&1 | cut -d' ' -f2), torch $(python3 -c 'import torch; print(torch.__version__)')"
+
+# Test data the developer checkout keeps in ../shared.
+if [ ! -d ../shared/realdata ] && [ -d .device/fixtures/shared ]; then
+  mkdir -p ../shared && cp -r .device/fixtures/shared/. ../shared/
+fi
+# Pure-Python wheels the GPU image lacks (no network there).
+SITE=/tmp/m3net-site
+if [ -d .device/wheels ]; then
+  python3 -m pip install -q --no-index --no-deps --target "$SITE" .device/wheels/*.whl >>"$OUT/install.log" 2>&1
+fi
+# spconv (peer), reassembled from the two carried halves (see RESULTS.md for why it is split).
+if [ -d /tmp/spconv_a ] && [ -d .device/spconv_b ]; then
+  whl=$(cat .device/spconv_b/NAME)
+  cat /tmp/spconv_a/part_* .device/spconv_b/part_* > "/tmp/$whl"
+  python3 -m pip install -q --no-index --no-deps --target "$SITE" "/tmp/$whl" .device/spconv_b/*.whl >>"$OUT/install.log" 2>&1 \
+    && log "spconv installed" || log "spconv install FAILED (see install.log)"
+fi
+export PYTHONPATH="$SITE${PYTHONPATH:+:$PYTHONPATH}"
+
+t0=$(date +%s)
+TORCH_CUDA_ARCH_LIST=${TORCH_CUDA_ARCH_LIST:-9.0} M3NET_CUDA=ON \
+  python3 -m pip install --no-build-isolation --no-deps -v . >"$OUT/build.log" 2>&1
+rc=$?
+log "build rc=$rc in $(( $(date +%s) - t0 ))s"
+if [ $rc -ne 0 ]; then grep -E "error|Error" "$OUT/build.log" | head -40; exit 1; fi
+# Run from a neutral folder so `import m3net` takes the installed package.
+python3 -c "import m3net; print('[gpu] m3net CUDA kernels:', m3net.WITH_CUDA)" | tee -a "$OUT/summary.txt"
+
+if [ "${TESTS:-tests}" != "none" ]; then
+  python3 -m pytest -q -rs -p no:cacheprovider ${TESTS:-tests} >"$OUT/pytest.log" 2>&1
+  log "pytest rc=$? :: $(tail -n 1 "$OUT/pytest.log")"
+  grep -E "^(FAILED|ERROR)" "$OUT/pytest.log" | head -20
+fi
+for bench in ${BENCHES:-}; do
+  name=$(basename "$bench" .py)
+  python3 "$bench" --out "$OUT/$name.json" >"$OUT/$name.log" 2>&1
+  log "$name rc=$?"
+  tail -n 12 "$OUT/$name.log"
+done
+cat "$OUT/summary.txt"

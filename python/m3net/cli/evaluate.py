@@ -1,0 +1,80 @@
+"""``m3net-eval RUN_OR_CKPT``: per-dataset mIoU / mAcc / per-class IoU of a trained model.
+
+Examples::
+
+    m3net-eval runs/quickstart-20250101-120000
+    m3net-eval runs/x/checkpoints/last.pt --tta --json scores.json
+    m3net-eval runs/x data.roots.nuscenes=/data/nuscenes data.val_split=val
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Sequence
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="m3net-eval",
+        description="Evaluate a trained m3net model on the validation split of each of its datasets.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=__doc__.split("Examples::", 1)[1],
+    )
+    parser.add_argument("run", metavar="RUN_OR_CKPT", help="a run folder (uses best.pt, else last.pt) or a checkpoint file")
+    parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="overrides of the stored config (data roots, eval.*)")
+    parser.add_argument("--tta", action="store_true", help="test-time augmentation (eval.tta.scales x eval.tta.flips)")
+    parser.add_argument("--split", default=None, help="split to evaluate (default: data.val_split)")
+    parser.add_argument("--device", default=None, help="cpu | cuda | auto (default: the run's experiment.device)")
+    parser.add_argument("--json", default=None, metavar="PATH", help="also write the scores as JSON")
+    parser.add_argument("--no-per-class", action="store_true", help="only the per-dataset summary table")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from m3net.engine.inference import cli_errors
+
+    with cli_errors("m3net-eval"):
+        from m3net.engine import Evaluator
+        from m3net.engine.inference import load_run
+        from m3net.metrics import format_scores_table
+
+        overrides = list(args.overrides) + (["eval.tta.enabled=true"] if args.tta else [])
+        run = load_run(args.run, overrides, device=args.device)
+        cfg = run.cfg
+        dataset = run.setup.joint_dataset(args.split or cfg.data.val_split, train=False, max_scans=cfg.data.eval_max_scans)
+        amp = bool(cfg.train.amp) and run.device.type == "cuda"
+
+        def autocast():
+            import contextlib
+
+            import torch
+
+            return torch.autocast("cuda", dtype=torch.float16) if amp else contextlib.nullcontext()
+
+        evaluator = Evaluator(
+            dataset,
+            run.setup.class_names,
+            run.setup.unified_to_local(),
+            run.device,
+            batch_size=int(cfg.eval.batch_size),
+            num_workers=int(cfg.data.num_workers),
+            tta=cfg.eval.tta,
+            absent_policy=str(cfg.eval.absent_classes),
+            autocast=autocast,
+        )
+        scores, seconds = evaluator.evaluate(run.model)
+        views = len(evaluator.views)
+        print(f"checkpoint {run.checkpoint_path} (step {run.checkpoint['trainer']['global_step']}), "
+              f"{views} view(s){' (TTA)' if views > 1 else ''}, {seconds:.1f} s")
+        print(format_scores_table(scores, per_class=not args.no_per_class))
+        if args.json:
+            payload = {"checkpoint": str(run.checkpoint_path), "tta_views": views, "datasets": {k: v.to_dict() for k, v in scores.items()}}
+            with open(args.json, "w") as handle:
+                json.dump(payload, handle, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

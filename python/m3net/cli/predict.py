@@ -1,0 +1,167 @@
+"""``m3net-predict CKPT SCAN_FILE --dataset NAME``: label one scan, write it in the dataset's format.
+
+Outputs (in ``--out``, default next to nothing: ``./predictions``):
+
+- SemanticKITTI-style datasets (semantickitti, semanticposs, rellis3d, semanticstf, synlidar,
+  daps3d): ``<stem>.label`` with the **raw** label ids of the dataset (uint32, instance bits 0;
+  SemanticSTF: int32), as ``semantic-kitti-api`` expects for submissions;
+- nuScenes: ``<stem>_lidarseg.bin`` uint8 with the lidarseg challenge ids 1..16 (0 = ignore), the
+  submission format of the nuScenes-lidarseg benchmark;
+- Waymo: ``<stem>_segment.npy`` int32 raw ``Segmentation.Type`` ids (1..22) per point (the official
+  submission is a protobuf; this is the per-point content it needs);
+- ``<stem>_bev.png``: a bird's-eye view coloured by predicted class.
+
+Examples::
+
+    m3net-predict runs/x/checkpoints/best.pt 000000.bin --dataset semantickitti
+    m3net-predict runs/x scan.pcd.bin --dataset nuscenes --tta --out preds/
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+KITTI_STYLE = ("semantickitti", "semanticposs", "rellis3d", "semanticstf", "synlidar", "daps3d", "kitti_object")
+
+
+def read_scan_file(dataset: str, path: str | Path):
+    """One point-cloud file in ``dataset``'s on-disk format -> :class:`~m3net.data.scan.Scan` (no labels).
+
+    KITTI-style ``.bin`` (the dataset's column count / intensity scale), nuScenes ``.pcd.bin``
+    (5 float32 columns, intensity 0..255) or a Waymo frame folder / ``coord.npy`` (Pointcept layout).
+    """
+    from m3net.data.datasets import DATASETS
+    from m3net.data.datasets.common import read_points_bin, scale_intensity
+    from m3net.data.scan import Scan
+
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"scan file not found: {path}")
+    if dataset in KITTI_STYLE:
+        layout = DATASETS[dataset].layout
+        raw = read_points_bin(path, layout.point_columns)
+        points, features = raw[:, :3], scale_intensity(raw[:, 3], layout.intensity_divisor)
+    elif dataset == "nuscenes":
+        raw = read_points_bin(path, 5)
+        points, features = raw[:, :3], scale_intensity(raw[:, 3], 255.0)
+    elif dataset == "waymo":
+        frame = path if path.is_dir() else path.parent
+        points = np.load(frame / "coord.npy").astype(np.float32)
+        strength = np.load(frame / "strength.npy").reshape(len(points), -1)
+        features = scale_intensity(strength[:, 0], 1.0)
+    else:
+        raise ValueError(f"m3net-predict cannot read single {dataset!r} files; supported: {', '.join((*KITTI_STYLE, 'nuscenes', 'waymo'))}")
+    scan = Scan(points=np.ascontiguousarray(points, dtype=np.float32), features=features, semantic=None, instance=None,
+                dataset=dataset, source=str(path), frame_id=path.stem)
+    return scan.validate()
+
+
+def _stem(path: Path) -> str:
+    name = path.name if path.is_file() else path.name or "scan"
+    for suffix in (".pcd.bin", ".bin", ".npy"):
+        if name.endswith(suffix):
+            return name[: -len(suffix)]
+    return name
+
+
+def write_official_labels(dataset: str, train_ids: np.ndarray, out_dir: Path, stem: str) -> Path:
+    """Predicted train ids -> the dataset's raw / submission ids, written in its file format."""
+    from m3net.data.labels import load_labelmaps
+
+    label_map = load_labelmaps([dataset])[dataset]
+    if dataset == "nuscenes":
+        path = out_dir / f"{stem}_lidarseg.bin"
+        (train_ids + 1).astype(np.uint8).tofile(path)  # challenge ids 1..16 (learning_map_official)
+        return path
+    train_to_raw = np.array([label_map.raw_id_of(name) for name in label_map.class_names], dtype=np.int64)
+    raw = train_to_raw[train_ids]
+    if dataset == "waymo":
+        path = out_dir / f"{stem}_segment.npy"
+        np.save(path, raw.astype(np.int32))
+        return path
+    from m3net.data.datasets import DATASETS
+
+    dtype = DATASETS[dataset].layout.label_dtype if dataset in DATASETS and hasattr(DATASETS[dataset], "layout") else np.uint32
+    path = out_dir / f"{stem}.label"
+    raw.astype(dtype).tofile(path)
+    return path
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="m3net-predict",
+        description="Predict per-point labels of one scan with a trained m3net model.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=__doc__.split("Examples::", 1)[1],
+    )
+    parser.add_argument("checkpoint", metavar="CKPT", help="a checkpoint file or a run folder")
+    parser.add_argument("scan", metavar="SCAN_FILE", help="point-cloud file in the dataset's format")
+    parser.add_argument("--dataset", required=True, help="which dataset's label space / format (e.g. semantickitti)")
+    parser.add_argument("--out", default="predictions", help="output folder (default: ./predictions)")
+    parser.add_argument("--tta", action="store_true", help="average eval.tta.scales x eval.tta.flips views")
+    parser.add_argument("--device", default=None, help="cpu | cuda | auto (default: the run's experiment.device)")
+    parser.add_argument("--bev-extent", type=float, default=50.0, help="half-size of the BEV render in metres")
+    parser.add_argument("--bev-resolution", type=float, default=0.1, help="metres per BEV pixel")
+    parser.add_argument("--no-png", action="store_true", help="skip the BEV render")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from m3net.engine.inference import cli_errors
+
+    with cli_errors("m3net-predict"):
+        import torch
+
+        from m3net.data.collate import collate_samples, input_features
+        from m3net.data.sampler import scan_to_sample
+        from m3net.data.transforms import build_transforms
+        from m3net.engine.evaluator import predict_points, tta_views
+        from m3net.engine.inference import load_run
+        from m3net.viz import class_palette, render_bev, write_png
+
+        run = load_run(args.checkpoint, ["eval.tta.enabled=true"] if args.tta else [], device=args.device)
+        setup = run.setup
+        if args.dataset not in setup.names:
+            print(f"m3net-predict: error: the model was trained on {setup.names}, not {args.dataset!r}", file=sys.stderr)
+            return 2
+        domain = setup.names.index(args.dataset)
+        scan = read_scan_file(args.dataset, args.scan)
+        transform = build_transforms(None, None, setup.ground_offsets.get(args.dataset), setup.ground_per_scan, train=False)
+        sample = transform(scan_to_sample(scan, domain, None), np.random.default_rng(0))
+        sample["input"] = input_features(sample["coord"], sample["feat"], setup.feature_keys)
+        sample["voxel_size"] = np.asarray(setup.voxel_sizes[args.dataset], dtype=np.float64)
+        batch = collate_samples([sample]).to(run.device)
+        xyz_columns = [(i, "xyz".index(k)) for i, k in enumerate(setup.feature_keys) if k in ("x", "y", "z")]
+        amp = bool(run.cfg.train.amp) and run.device.type == "cuda"
+
+        def autocast():
+            import contextlib
+
+            return torch.autocast("cuda", dtype=torch.float16) if amp else contextlib.nullcontext()
+
+        probs = predict_points(run.model, batch, tta_views(run.cfg.eval.tta), xyz_columns, autocast)
+        unified = probs.argmax(dim=1)
+        local = setup.unified_to_local()[domain].to(unified.device)[unified].cpu().numpy()
+        out_dir = Path(args.out)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        stem = _stem(Path(args.scan))
+        label_path = write_official_labels(args.dataset, local, out_dir, stem)
+        print(f"{scan.num_points} points -> {label_path}")
+        names = setup.class_names[args.dataset]
+        counts = np.bincount(local, minlength=len(names))
+        top = ", ".join(f"{names[i]} {100 * counts[i] / max(len(local), 1):.1f}%" for i in np.argsort(-counts)[:5] if counts[i])
+        print(f"most frequent predicted classes: {top}")
+        if not args.no_png:
+            image = render_bev(scan.points, local, class_palette(names), args.bev_extent, args.bev_resolution)
+            png = write_png(out_dir / f"{stem}_bev.png", image)
+            print(f"bird's-eye view -> {png}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,71 @@
+"""``m3net-train``: train one set of parameters on several LiDAR datasets.
+
+Examples::
+
+    m3net-train                                   # CPU quick start on the synthetic benchmark
+    m3net-train --config m3net-data data.roots.semantickitti=/data/kitti ...
+    m3net-train --config naive-joint data.voxel_size.nuscenes=0.1 train.epochs=10
+    m3net-train --resume runs/quickstart-20250101-120000        # continue an interrupted run
+    torchrun --nproc_per_node 4 -m m3net.cli.train --config m3net-data     # DDP
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Sequence
+
+DEFAULT_PRESET = "quickstart"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="m3net-train",
+        description="Train an M3Net segmentation model on one or more LiDAR datasets (config presets + key=value overrides).",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=__doc__.split("Examples::", 1)[1],
+    )
+    parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="config overrides, e.g. train.epochs=5")
+    parser.add_argument("-c", "--config", default=None, help=f"preset name or YAML file (default: {DEFAULT_PRESET})")
+    parser.add_argument("--resume", default=None, metavar="RUN_OR_CKPT", help="continue from a run folder's last.pt or a checkpoint")
+    parser.add_argument("--run-dir", default=None, help="run folder (default: <experiment.output_dir>/<name>-<timestamp>)")
+    parser.add_argument("--list-presets", action="store_true", help="print the packaged presets and exit")
+    parser.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from m3net.config import config_from_dict, list_presets, load_config
+    from m3net.engine.inference import cli_errors
+
+    if args.list_presets:
+        print("\n".join(list_presets()))
+        return 0
+    with cli_errors("m3net-train"):
+        import yaml
+
+        from m3net.engine import Trainer, find_checkpoint, load_checkpoint
+        from m3net.engine.distributed import cleanup_distributed
+
+        resume = None
+        if args.resume:
+            resume = find_checkpoint(args.resume, prefer=("last.pt",))
+        if args.config or not resume:
+            cfg = load_config(args.config or DEFAULT_PRESET, args.overrides)
+        else:  # resume with the run's own config (plus any overrides)
+            cfg = config_from_dict(load_checkpoint(resume)["config"], args.overrides)
+        if args.print_config:
+            print(yaml.safe_dump(cfg.to_dict(), sort_keys=False))
+            return 0
+        try:
+            trainer = Trainer(cfg, run_dir=args.run_dir, resume=resume)
+            trainer.train()
+            if trainer.is_main:
+                print(f"run folder: {trainer.run_dir}")
+        finally:
+            cleanup_distributed()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

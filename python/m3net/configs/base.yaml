@@ -1,0 +1,121 @@
+# m3net base config: every key the system knows, with its default. Presets inherit from it with
+# `_base_: base` and may only change keys defined here (prefix a key with '+' to add one).
+# Command line: m3net-train --config PRESET key.path=value ...  (e.g. data.voxel_size.nuscenes=0.1)
+
+experiment:
+  name: null               # run folder name prefix; null = the preset name
+  seed: 0
+  output_dir: runs         # runs/<name>-<YYYYmmdd-HHMMSS>/
+  device: auto             # auto (cuda if available) | cpu | cuda | cuda:<k>
+  deterministic: false     # torch.use_deterministic_algorithms (CPU runs are deterministic anyway)
+  tensorboard: true        # TensorBoard scalars in <run>/tensorboard (warns if not installed)
+  progress_bar: true
+
+data:
+  datasets: [semantickitti, nuscenes, waymo]
+  # Dataset roots in their official layouts. null = the synthetic benchmark (data.synthetic.root).
+  roots: {semantickitti: null, nuscenes: null, waymo: null, semanticposs: null, rellis3d: null,
+          semanticstf: null, synlidar: null, daps3d: null}
+  synthetic:
+    root: ~/.cache/m3net/synthetic   # $M3NET_SYNTHETIC_ROOT overrides
+    generate_if_missing: true
+    num_train: 60
+    num_val: 12
+    seed: 0
+    with_images: false
+  train_split: train
+  val_split: val
+  # Relative sampling weight of each dataset; batches mix datasets unless mix_batches is false.
+  ratios: {semantickitti: 1.0, nuscenes: 1.0, waymo: 1.0, semanticposs: 1.0, rellis3d: 1.0,
+           semanticstf: 1.0, synlidar: 1.0, daps3d: 1.0}
+  mix_batches: true
+  # Dataset-specific rasterisation (paper: 0.05 SemanticKITTI, 0.1 nuScenes, 0.05 Waymo), metres;
+  # a number or [sx, sy, sz]; null = DATASET_INFO's value. shared_voxel_size (naive joint) wins.
+  voxel_size: {semantickitti: 0.05, nuscenes: 0.1, waymo: 0.05, semanticposs: null, rellis3d: null,
+               semanticstf: null, synlidar: null, daps3d: null}
+  shared_voxel_size: null
+  # Training clip box (x0, y0, z0, x1, y1, z1) in the sensor frame (M3Net release values).
+  point_range:
+    semantickitti: [-50.0, -50.0, -4.0, 50.0, 50.0, 2.0]
+    nuscenes: [-50.0, -50.0, -5.0, 50.0, 50.0, 3.0]
+    waymo: [-75.2, -75.2, -4.0, 75.2, 75.2, 2.0]
+    semanticposs: null
+    rellis3d: null
+    semanticstf: null
+    synlidar: null
+    daps3d: null
+  # Ground-plane coordinate alignment: offset sigma per dataset so the ground lies at z = 0.
+  ground_alignment:
+    mode: none             # none | sensor_height | percentile | ransac
+    scope: dataset         # dataset: one offset per dataset (median over estimate_scans scans) | scan
+    estimate_scans: 16
+    percentile: 2.0
+    sensor_height: {semantickitti: null, nuscenes: null, waymo: null, semanticposs: null,
+                    rellis3d: null, semanticstf: null, synlidar: null, daps3d: null}  # null = DATASET_INFO
+  features: [x, y, z, intensity]   # model input per point (voxel mean)
+  max_points: null         # cap on points per training scan (random subsample); null = all
+  num_workers: 2
+  eval_max_scans: null     # evaluate on the first K validation scans of each dataset; null = all
+
+augment:
+  rotate_z: {enabled: true, p: 0.5, range: [-3.141592653589793, 3.141592653589793]}
+  scale: {enabled: true, range: [0.9, 1.1]}
+  flip: {enabled: true, p: 0.5}            # x and y independently -> x, y and xy flips
+  jitter: {enabled: true, sigma: 0.005, clip: 0.02}
+  mix3d: {enabled: false, p: 0.5}          # union of two scans of the same dataset
+
+model:
+  backbone:
+    name: minkunet         # minkunet | point_mlp
+    in_channels: 4
+    channels: [32, 64, 128, 256, 256, 128, 96, 96]
+    layers: [2, 3, 4, 6, 2, 2, 2, 2]
+    stem_kernel: 5
+    global_context: true   # point_mlp only
+  norm:
+    type: batchnorm        # batchnorm (shared) | decoupled (per-dataset statistics and affine)
+    eps: 0.001
+    momentum: 0.01
+    sync: true             # all-reduce BN statistics across DDP ranks
+  head:
+    dropout: 0.0
+
+loss:
+  cross_entropy: 1.0
+  lovasz: 1.0
+  label_smoothing: 0.0
+
+optimizer:
+  name: adamw
+  lr: 0.002
+  weight_decay: 0.005
+  betas: [0.9, 0.999]
+
+scheduler:
+  name: onecycle           # onecycle (M3Net release) | cosine | constant
+  pct_start: 0.04
+  div_factor: 10.0
+  final_div_factor: 100.0
+  warmup_iters: 0          # cosine only: linear warm-up
+  min_lr_ratio: 0.0        # cosine only
+
+train:
+  epochs: 50
+  iters_per_epoch: null    # null = ceil(sum of dataset sizes / global batch)
+  batch_size: 6            # per process
+  amp: true                # mixed precision (CUDA only; ignored on CPU)
+  grad_clip: 10.0          # max gradient norm; null disables
+  log_interval: 10         # iterations between log lines / TensorBoard points
+  checkpoint_interval: 1   # epochs between checkpoints (last.pt is refreshed every time)
+  checkpoint_every_iters: null   # also checkpoint every K iterations (resume mid-epoch)
+  eval_interval: 1         # epochs between validations; 0 = only at the end
+  keep_checkpoints: 2      # epoch_*.pt files to keep (last.pt and best.pt always kept)
+
+eval:
+  batch_size: 1
+  absent_classes: official # official | exclude (nuScenes devkit) | zero (semantic-kitti-api)
+  per_class: true
+  tta:
+    enabled: false
+    scales: [0.9, 0.95, 1.0, 1.05, 1.1]
+    flips: [none, xy]

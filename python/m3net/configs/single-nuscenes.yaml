@@ -1,0 +1,4 @@
+# Standalone training on nuScenes.
+_base_: base
+data:
+  datasets: [nuscenes]

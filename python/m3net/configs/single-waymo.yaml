@@ -1,0 +1,4 @@
+# Standalone training on Waymo Open.
+_base_: base
+data:
+  datasets: [waymo]

@@ -1,0 +1,275 @@
+"""From a config to datasets: roots (real or synthetic), voxel sizes, ground offsets, label space.
+
+Everything the model needs to see data the way it was trained (voxel sizes, ground offsets,
+feature keys, label space) is collected in :class:`DataSetup` and stored in every checkpoint, so
+``m3net-eval`` / ``m3net-predict`` reproduce the training-time pipeline exactly.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+import torch
+
+from m3net.data.sampler import DomainSpec, JointDataset
+from m3net.data.transforms import build_transforms
+from m3net.models.ground import GROUND_MODES, estimate_dataset_offset
+
+__all__ = [
+    "DataSetup",
+    "DatasetRootError",
+    "build_data_setup",
+    "dataset_info",
+    "ensure_synthetic_data",
+    "resolve_device",
+    "synthetic_root",
+]
+
+
+class DatasetRootError(FileNotFoundError):
+    """A configured dataset root that does not exist or is not in the expected layout."""
+
+
+def resolve_device(spec: str) -> torch.device:
+    """``auto`` -> cuda if available else cpu; ``cuda``/``cuda:k`` without a GPU is an error."""
+    spec = str(spec or "auto")
+    if spec == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device = torch.device(spec)
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise RuntimeError(
+                f"experiment.device={spec!r} but CUDA is not available (torch {torch.__version__}, "
+                f"built with CUDA: {torch.version.cuda or 'no'}). Use experiment.device=cpu or auto."
+            )
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise RuntimeError(f"experiment.device={spec!r} but only {torch.cuda.device_count()} CUDA device(s) exist")
+    return device
+
+
+def dataset_info(name: str, key: str, default: Any = None) -> Any:
+    """A field of ``m3net.data.datasets.DATASET_INFO[name]`` (mapping or attribute style)."""
+    from m3net.data.datasets import DATASET_INFO
+
+    if name not in DATASET_INFO:
+        raise KeyError(f"unknown dataset {name!r}; known: {sorted(DATASET_INFO)}")
+    info = DATASET_INFO[name]
+    value = info.get(key, default) if isinstance(info, Mapping) else getattr(info, key, default)
+    return default if value is None else value
+
+
+def synthetic_root(data_cfg: Mapping[str, Any]) -> Path:
+    """Where the synthetic benchmark lives (``$M3NET_SYNTHETIC_ROOT`` wins over the config)."""
+    return Path(os.environ.get("M3NET_SYNTHETIC_ROOT") or data_cfg["synthetic"]["root"]).expanduser()
+
+
+def ensure_synthetic_data(data_cfg: Mapping[str, Any], datasets: Sequence[str], log=print) -> Path:
+    """Generate the synthetic datasets that are missing under the synthetic root; return the root."""
+    root = synthetic_root(data_cfg)
+    missing = [name for name in datasets if not (root / name).is_dir()]
+    if missing:
+        syn = data_cfg["synthetic"]
+        if not syn.get("generate_if_missing", True):
+            raise DatasetRootError(
+                f"synthetic data for {missing} not found under {root} and data.synthetic.generate_if_missing is false; "
+                f"run `m3net-synth` or set data.roots.<dataset>=/path/to/dataset"
+            )
+        from m3net.data.synthetic import generate
+
+        log(f"generating synthetic data for {missing} under {root} ({syn['num_train']} train + {syn['num_val']} val scans each)")
+        generate(
+            root,
+            datasets=tuple(missing),
+            num_train=int(syn["num_train"]),
+            num_val=int(syn["num_val"]),
+            seed=int(syn["seed"]),
+            with_images=bool(syn.get("with_images", False)),
+        )
+    return root
+
+
+def _dataset_root(data_cfg: Mapping[str, Any], name: str) -> tuple[Path, bool]:
+    configured = (data_cfg.get("roots") or {}).get(name)
+    if configured is None:
+        return synthetic_root(data_cfg) / name, True
+    root = Path(str(configured)).expanduser()
+    if not root.is_dir():
+        raise DatasetRootError(f"data.roots.{name} = {configured!r}: directory does not exist")
+    return root, False
+
+
+def _voxel_size(data_cfg: Mapping[str, Any], name: str) -> tuple[float, float, float]:
+    value = data_cfg.get("shared_voxel_size")
+    if value is None:
+        value = (data_cfg.get("voxel_size") or {}).get(name)
+    if value is None:
+        value = dataset_info(name, "voxel_size")
+    if value is None:
+        raise KeyError(f"no voxel size for dataset {name!r}: set data.voxel_size.{name}")
+    sizes = [float(value)] * 3 if np.isscalar(value) else [float(v) for v in value]
+    if len(sizes) != 3 or min(sizes) <= 0:
+        raise ValueError(f"voxel size of {name} must be a positive number or [sx, sy, sz], got {value!r}")
+    return (sizes[0], sizes[1], sizes[2])
+
+
+def _point_range(data_cfg: Mapping[str, Any], name: str) -> list[float] | None:
+    box = (data_cfg.get("point_range") or {}).get(name)
+    if box is None:
+        box = dataset_info(name, "point_range")
+    return None if box is None else [float(v) for v in box]
+
+
+@dataclass
+class DataSetup:
+    """The resolved data side of a run (see module docstring)."""
+
+    names: list[str]
+    roots: dict[str, str]
+    voxel_sizes: dict[str, tuple[float, float, float]]
+    point_ranges: dict[str, list[float] | None]
+    ground_offsets: dict[str, list[float] | None]
+    ground_per_scan: str | None
+    feature_keys: list[str]
+    unified_names: list[str]
+    class_masks: np.ndarray
+    to_unified: dict[str, np.ndarray]
+    class_names: dict[str, list[str]]
+    label_space: Any = field(default=None, repr=False)
+
+    def reader(self, name: str, split: str) -> Any:
+        """The ``split`` reader of dataset ``name`` (a ``Dataset[Scan]``)."""
+        return _reader(name, self.roots[name], split)
+
+    def joint_dataset(self, split: str, train: bool, aug_cfg: Mapping | None = None, max_points: int | None = None,
+                      mix3d_p: float = 0.0, max_scans: int | None = None) -> JointDataset:
+        """A :class:`JointDataset` over ``split`` of every dataset, with train or eval transforms."""
+        domains = []
+        for name in self.names:
+            reader = self.reader(name, split)
+            if max_scans is not None and len(reader) > max_scans:
+                reader = torch.utils.data.Subset(reader, range(int(max_scans)))
+            transform = build_transforms(
+                aug_cfg if train else None,
+                self.point_ranges.get(name),
+                self.ground_offsets.get(name),
+                self.ground_per_scan,
+                max_points=max_points,
+                train=train,
+            )
+            domains.append(DomainSpec(name, reader, transform, self.voxel_sizes[name], self.to_unified[name]))
+        return JointDataset(domains, self.feature_keys, mix3d_p=mix3d_p if train else 0.0)
+
+    def unified_to_local(self) -> torch.Tensor:
+        """``[D, K]`` int64: dataset train id of each unified class (-1 where the dataset lacks it)."""
+        table = torch.full((len(self.names), len(self.unified_names)), -1, dtype=torch.long)
+        for d, name in enumerate(self.names):
+            ids = torch.as_tensor(self.to_unified[name], dtype=torch.long)
+            table[d, ids] = torch.arange(ids.numel())
+        return table
+
+    def to_meta(self) -> dict:
+        """A plain-data copy for checkpoints."""
+        return {
+            "names": self.names,
+            "voxel_sizes": {k: list(v) for k, v in self.voxel_sizes.items()},
+            "point_ranges": self.point_ranges,
+            "ground_offsets": self.ground_offsets,
+            "ground_per_scan": self.ground_per_scan,
+            "feature_keys": self.feature_keys,
+            "unified_names": self.unified_names,
+            "class_masks": self.class_masks.tolist(),
+            "to_unified": {k: v.tolist() for k, v in self.to_unified.items()},
+            "class_names": self.class_names,
+        }
+
+
+def _ground_offsets(data_cfg: Mapping[str, Any], names: Sequence[str], readers: Mapping[str, Any]) -> tuple[dict, str | None]:
+    ground = data_cfg.get("ground_alignment") or {"mode": "none"}
+    mode = ground.get("mode", "none")
+    if mode not in GROUND_MODES:
+        raise ValueError(f"data.ground_alignment.mode must be one of {GROUND_MODES}, got {mode!r}")
+    if mode == "none":
+        return {name: None for name in names}, None
+    if mode == "sensor_height":
+        offsets = {}
+        for name in names:
+            height = (ground.get("sensor_height") or {}).get(name)
+            height = dataset_info(name, "sensor_height") if height is None else height
+            if height is None:
+                raise KeyError(f"no sensor height for {name!r}: set data.ground_alignment.sensor_height.{name}")
+            offsets[name] = [0.0, 0.0, float(height)]
+        return offsets, None
+    if ground.get("scope", "dataset") == "scan":
+        return {name: None for name in names}, mode
+    offsets = {}
+    for name in names:
+        reader = readers[name]
+        count = min(int(ground.get("estimate_scans", 16)), len(reader))
+        picks = np.linspace(0, len(reader) - 1, count).round().astype(int) if count else []
+        offsets[name] = estimate_dataset_offset((reader[int(i)].points for i in picks), mode, float(ground.get("percentile", 2.0)))
+    return offsets, None
+
+
+def build_data_setup(cfg: Mapping[str, Any], meta: Mapping[str, Any] | None = None, log=print,
+                     generate: bool = True) -> DataSetup:
+    """Resolve the data side of ``cfg``; with ``meta`` (from a checkpoint) reuse its trained pipeline."""
+    from m3net.data.labels import UnifiedLabelSpace
+
+    data_cfg = cfg["data"]
+    names = list(meta["names"]) if meta else [str(n) for n in data_cfg["datasets"]]
+    if not names:
+        raise ValueError("data.datasets is empty")
+    roots: dict[str, str] = {}
+    synthetic = []
+    for name in names:
+        root, is_synthetic = _dataset_root(data_cfg, name)
+        roots[name] = str(root)
+        if is_synthetic:
+            synthetic.append(name)
+    if synthetic and generate:
+        ensure_synthetic_data(data_cfg, synthetic, log=log)
+    space = UnifiedLabelSpace(names)
+    if meta:
+        voxel_sizes = {k: tuple(v) for k, v in meta["voxel_sizes"].items()}
+        point_ranges = dict(meta["point_ranges"])
+        offsets, per_scan = dict(meta["ground_offsets"]), meta["ground_per_scan"]
+        feature_keys = list(meta["feature_keys"])
+        if list(meta["unified_names"]) != list(space.names):
+            raise ValueError("the checkpoint's unified label space differs from this m3net version's label maps")
+    else:
+        voxel_sizes = {name: _voxel_size(data_cfg, name) for name in names}
+        point_ranges = {name: _point_range(data_cfg, name) for name in names}
+        feature_keys = [str(k) for k in data_cfg["features"]]
+        setup_readers = {}
+        if (data_cfg.get("ground_alignment") or {}).get("mode") in ("percentile", "ransac"):
+            setup_readers = {name: _reader(name, roots[name], data_cfg["train_split"]) for name in names}
+        offsets, per_scan = _ground_offsets(data_cfg, names, setup_readers)
+    in_channels = cfg["model"]["backbone"]["in_channels"]
+    if int(in_channels) != len(feature_keys):
+        raise ValueError(f"model.backbone.in_channels={in_channels} but data.features has {len(feature_keys)} entries {feature_keys}")
+    return DataSetup(
+        names=names,
+        roots=roots,
+        voxel_sizes=voxel_sizes,
+        point_ranges=point_ranges,
+        ground_offsets=offsets,
+        ground_per_scan=per_scan,
+        feature_keys=feature_keys,
+        unified_names=list(space.names),
+        class_masks=np.stack([space.class_mask(n) for n in names]),
+        to_unified={n: np.asarray(space.dataset_to_unified[n], dtype=np.int64) for n in names},
+        class_names={n: list(space.label_maps[n].class_names) for n in names},
+        label_space=space,
+    )
+
+
+def _reader(name: str, root: str, split: str) -> Any:
+    from m3net.data.datasets import build_dataset
+
+    try:
+        return build_dataset(name, root, split)
+    except FileNotFoundError as exc:
+        raise DatasetRootError(f"dataset {name!r} (root {root}, split {split!r}): {exc}") from exc

@@ -1,0 +1,351 @@
+"""The trainer: one set of parameters over several LiDAR datasets at once.
+
+Lifecycle: ``Trainer(cfg)`` resolves the device and process group, the run folder, the data
+(real or synthetic, generated on demand), the model, optimizer, schedule and AMP scaler;
+``train()`` loops epochs of ``iters_per_epoch`` iterations and calls the hooks (progress, logs,
+TensorBoard, evaluation, checkpoints). ``Trainer(cfg, resume=ckpt)`` continues a run exactly:
+model, optimizer, scheduler, scaler, sampler position and RNG states are restored, and the
+sampler replays the same batches, so an interrupted + resumed CPU run ends with the same weights
+as an uninterrupted one.
+"""
+from __future__ import annotations
+
+import json
+import math
+import random
+import time
+from contextlib import nullcontext
+from datetime import datetime
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+import torch
+from torch import nn
+from torch.utils.data import DataLoader
+
+import m3net
+from m3net.config import Config, save_config
+from m3net.data.collate import PointBatch, collate_samples
+from m3net.data.sampler import MultiDatasetBatchSampler
+from m3net.losses import build_segmentation_loss
+from m3net.models import build_model, voxel_majority_labels
+
+from .checkpoint import capture_rng_state, load_checkpoint, restore_rng_state, save_checkpoint
+from .data_setup import DataSetup, build_data_setup, resolve_device
+from .distributed import barrier, broadcast_object, init_distributed
+from .evaluator import Evaluator
+from .hooks import CheckpointHook, EvalHook, Hook, LoggerHook, ProgressHook, TensorBoardHook
+from .optim import build_optimizer, build_scheduler
+
+__all__ = ["Trainer", "seed_everything", "unwrap"]
+
+
+def seed_everything(seed: int) -> None:
+    """Seed Python, numpy and torch (every rank uses the same seed: identical initial weights)."""
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def unwrap(model: nn.Module) -> nn.Module:
+    """The module inside a DistributedDataParallel wrapper (or the model itself)."""
+    return model.module if isinstance(model, nn.parallel.DistributedDataParallel) else model
+
+
+class Trainer:
+    """Multi-dataset segmentation training (see module docstring).
+
+    Args:
+        cfg: the resolved config (``m3net.config.load_config``).
+        run_dir: the run folder; default ``<experiment.output_dir>/<name>-<timestamp>`` (or the
+            resumed checkpoint's run folder).
+        resume: a checkpoint path (``<run>/checkpoints/last.pt``) to continue from.
+        extra_hooks: hooks appended after the built-in ones (tests use this to interrupt a run).
+    """
+
+    def __init__(self, cfg: Config, run_dir: str | Path | None = None, resume: str | Path | None = None,
+                 extra_hooks: Sequence[Hook] = ()):
+        self.cfg = cfg
+        device = resolve_device(cfg.experiment.device)
+        self.dist = init_distributed(device)
+        if device.type == "cuda" and self.dist.world_size > 1:
+            device = torch.device("cuda", self.dist.local_rank)
+        if device.type == "cuda":
+            torch.cuda.set_device(device)
+        self.device = device
+        self.is_main = self.dist.is_main
+        if cfg.experiment.deterministic:
+            torch.use_deterministic_algorithms(True, warn_only=True)
+        seed_everything(int(cfg.experiment.seed))
+
+        resume_state = load_checkpoint(resume, map_location="cpu") if resume else None
+        self.run_dir = self._make_run_dir(run_dir, resume)
+        self.checkpoint_dir = self.run_dir / "checkpoints"
+        self._log_file = self.run_dir / "train.log"
+        self._metrics_file = self.run_dir / "metrics.jsonl"
+        if self.is_main:
+            save_config(cfg, self.run_dir / "config.yaml")
+            self.log(f"m3net {m3net.__version__}, torch {torch.__version__}, device {self._device_name()}, "
+                     f"world size {self.dist.world_size}; run folder {self.run_dir}", echo=True)
+
+        self.setup = self._build_data(resume_state)
+        train_cfg = cfg.train
+        self.train_set = self.setup.joint_dataset(
+            cfg.data.train_split,
+            train=True,
+            aug_cfg=cfg.augment,
+            max_points=cfg.data.max_points,
+            mix3d_p=float(cfg.augment.mix3d.p) if cfg.augment.mix3d.enabled else 0.0,
+        )
+        self.val_set = self.setup.joint_dataset(cfg.data.val_split, train=False, max_scans=cfg.data.eval_max_scans)
+
+        model = build_model(cfg.model, torch.from_numpy(self.setup.class_masks)).to(self.device)
+        self.model = model
+        self.ddp_model: nn.Module = model
+        if self.dist.world_size > 1:
+            self.ddp_model = nn.parallel.DistributedDataParallel(
+                model, device_ids=[self.device.index] if self.device.type == "cuda" else None
+            )
+        self.criterion = build_segmentation_loss(cfg.loss)
+
+        self.batch_size = int(train_cfg.batch_size)
+        global_batch = self.batch_size * self.dist.world_size
+        self.iters_per_epoch = int(train_cfg.iters_per_epoch or math.ceil(len(self.train_set) / global_batch))
+        self.epochs = int(train_cfg.epochs)
+        self.optimizer = build_optimizer(model, cfg.optimizer)
+        self.scheduler = build_scheduler(self.optimizer, cfg.scheduler, self.epochs * self.iters_per_epoch)
+        self.amp = bool(train_cfg.amp) and self.device.type == "cuda"
+        self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp)
+        self.grad_clip = float(train_cfg.grad_clip) if train_cfg.grad_clip else None
+
+        self.sampler = MultiDatasetBatchSampler(
+            self.train_set.sizes,
+            [float(cfg.data.ratios.get(name, 1.0)) for name in self.setup.names],
+            self.batch_size,
+            self.iters_per_epoch,
+            mix=bool(cfg.data.mix_batches),
+            seed=int(cfg.experiment.seed),
+            rank=self.dist.rank,
+            world_size=self.dist.world_size,
+        )
+        workers = int(cfg.data.num_workers)
+        self.loader = DataLoader(
+            self.train_set,
+            batch_sampler=self.sampler,
+            num_workers=workers,
+            collate_fn=collate_samples,
+            pin_memory=self.device.type == "cuda",
+            persistent_workers=workers > 0,
+            # A private generator: creating loader iterators must not consume the global torch RNG
+            # (checkpointed for dropout etc.), or resumed runs would drift from uninterrupted ones.
+            generator=torch.Generator().manual_seed(int(cfg.experiment.seed)),
+        )
+
+        self.epoch = 0  # completed epochs
+        self.iter_in_epoch = 0  # completed iterations of the current epoch
+        self.global_step = 0
+        self.best_miou = -math.inf
+        self.last_eval: dict | None = None
+        self.train_seconds = 0.0
+        self._evaluator: Evaluator | None = None
+        if resume_state is not None:
+            self.load_state(resume_state)
+            if self.is_main:
+                self.log(f"resumed from {resume} at epoch {self.epoch} iteration {self.iter_in_epoch} (step {self.global_step})", echo=True)
+
+        tensorboard = TensorBoardHook(train_cfg.log_interval, enabled=bool(cfg.experiment.tensorboard))
+        self.hooks: list[Hook] = [
+            ProgressHook(enabled=bool(cfg.experiment.progress_bar)),
+            LoggerHook(train_cfg.log_interval),
+            tensorboard,
+            EvalHook(train_cfg.eval_interval, tensorboard),
+            CheckpointHook(train_cfg.checkpoint_interval, train_cfg.checkpoint_every_iters, train_cfg.keep_checkpoints),
+            *extra_hooks,
+        ]
+
+    # ------------------------------------------------------------------------------------ setup
+    def _device_name(self) -> str:
+        if self.device.type == "cuda":
+            return f"{self.device} ({torch.cuda.get_device_name(self.device)})"
+        return "cpu"
+
+    def _make_run_dir(self, run_dir: str | Path | None, resume: str | Path | None) -> Path:
+        if run_dir is None and resume is not None:
+            ckpt = Path(resume).resolve()
+            run_dir = ckpt.parent.parent if ckpt.parent.name == "checkpoints" else ckpt.parent
+        if run_dir is None and self.is_main:
+            exp = self.cfg.experiment
+            name = exp.name or exp.get("preset") or "run"
+            stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+            run_dir = Path(exp.output_dir).expanduser() / f"{name}-{stamp}"
+            suffix = 1
+            while run_dir.exists():
+                run_dir = run_dir.with_name(f"{name}-{stamp}-{suffix}")
+                suffix += 1
+        run_dir = Path(broadcast_object(str(run_dir) if run_dir is not None else None))
+        if self.is_main:
+            (run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
+        barrier()
+        return run_dir
+
+    def _build_data(self, resume_state: dict | None) -> DataSetup:
+        meta = resume_state["meta"] if resume_state is not None else None
+        log = (lambda msg: self.log(msg, echo=True)) if self.is_main else (lambda msg: None)
+        if self.is_main:  # rank 0 generates synthetic data (if needed) while the others wait
+            setup = build_data_setup(self.cfg, meta=meta, log=log)
+        barrier()
+        if not self.is_main:
+            setup = build_data_setup(self.cfg, meta=meta, log=log, generate=False)
+        if self.is_main:
+            for name in setup.names:
+                self.log(f"dataset {name}: root {setup.roots[name]}, voxel {setup.voxel_sizes[name]}, "
+                         f"ground offset {setup.ground_offsets[name] or setup.ground_per_scan or 'none'}", echo=True)
+        return setup
+
+    # ---------------------------------------------------------------------------------- logging
+    def log(self, message: str, echo: bool = False) -> None:
+        """Append to ``train.log`` (rank 0) and optionally print (without breaking tqdm bars)."""
+        if not self.is_main:
+            return
+        stamp = datetime.now().strftime("%Y-%m-%d %H:%M:%S")
+        with self._log_file.open("a") as handle:
+            handle.write(f"[{stamp}] {message}\n")
+        if echo:
+            from tqdm.auto import tqdm
+
+            tqdm.write(message)
+
+    def write_metrics_record(self, record: dict) -> None:
+        if self.is_main:
+            with self._metrics_file.open("a") as handle:
+                handle.write(json.dumps(record) + "\n")
+
+    # ------------------------------------------------------------------------------ checkpoints
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "model": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "scaler": self.scaler.state_dict(),
+            "trainer": {
+                "epoch": self.epoch,
+                "iter_in_epoch": self.iter_in_epoch,
+                "global_step": self.global_step,
+                "best_miou": self.best_miou,
+                "train_seconds": self.train_seconds,
+            },
+            "sampler": self.sampler.state_dict(),
+            "rng": capture_rng_state(),
+            "config": self.cfg.to_dict(),
+            "meta": self.setup.to_meta(),
+            "versions": {"m3net": m3net.__version__, "torch": torch.__version__},
+        }
+
+    def load_state(self, state: dict[str, Any]) -> None:
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.scaler.load_state_dict(state["scaler"])
+        progress = state["trainer"]
+        self.epoch = int(progress["epoch"])
+        self.iter_in_epoch = int(progress["iter_in_epoch"])
+        self.global_step = int(progress["global_step"])
+        self.best_miou = float(progress["best_miou"])
+        self.train_seconds = float(progress.get("train_seconds", 0.0))
+        restore_rng_state(state["rng"])
+
+    def save(self, name: str) -> Path | None:
+        """Write ``checkpoints/<name>`` atomically (rank 0 only)."""
+        if not self.is_main:
+            return None
+        return save_checkpoint(self.state_dict(), self.checkpoint_dir / name)
+
+    # ---------------------------------------------------------------------------------- training
+    def autocast(self):
+        return torch.autocast(device_type="cuda", dtype=torch.float16) if self.amp else nullcontext()
+
+    def train_step(self, batch: PointBatch) -> dict[str, float]:
+        """One optimisation step on a batch; returns the logged scalars."""
+        batch = batch.to(self.device, non_blocking=True)
+        if batch.segment is None:
+            raise ValueError("training batch without labels (is the train split labelled?)")
+        with self.autocast():
+            out = self.ddp_model(batch)
+            target = voxel_majority_labels(batch.segment, out.point2voxel, out.voxel_logits.shape[0], self.model.num_classes)
+            loss, parts = self.criterion(out.voxel_logits, target)
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"non-finite loss {loss.item()} at step {self.global_step} (frames {batch.names})")
+        self.scaler.scale(loss).backward()
+        if self.grad_clip is not None:
+            self.scaler.unscale_(self.optimizer)
+            nn.utils.clip_grad_norm_(self.model.parameters(), self.grad_clip)
+        self.scaler.step(self.optimizer)
+        self.scaler.update()
+        self.optimizer.zero_grad(set_to_none=True)
+        self.scheduler.step()
+        return {"loss": float(loss.detach()), **{f"loss_{k}": float(v) for k, v in parts.items()},
+                "lr": float(self.optimizer.param_groups[0]["lr"])}
+
+    def _call_hooks(self, stage: str, *args: Any) -> None:
+        for hook in self.hooks:
+            getattr(hook, stage)(self, *args)
+
+    def train(self) -> dict | None:
+        """Run (or finish) the schedule; returns the final validation record (rank 0)."""
+        self.model.train()
+        self._call_hooks("before_train")
+        global_batch = self.batch_size * self.dist.world_size
+        while self.epoch < self.epochs:
+            self.sampler.set_epoch(self.epoch, self.iter_in_epoch)
+            self._call_hooks("before_epoch")
+            tick = time.perf_counter()
+            for batch in self.loader:
+                outputs = self.train_step(batch)
+                now = time.perf_counter()
+                self.train_seconds += now - tick
+                outputs["scans_per_s"] = global_batch / max(now - tick, 1e-9)
+                tick = now
+                self.iter_in_epoch += 1
+                self.global_step += 1
+                self._call_hooks("after_iter", outputs)
+            self.epoch += 1
+            self.iter_in_epoch = 0
+            self._call_hooks("after_epoch")
+        self._call_hooks("after_train")
+        return self.last_eval
+
+    # -------------------------------------------------------------------------------- evaluation
+    @property
+    def evaluator(self) -> Evaluator:
+        if self._evaluator is None:
+            self._evaluator = Evaluator(
+                self.val_set,
+                self.setup.class_names,
+                self.setup.unified_to_local(),
+                self.device,
+                batch_size=int(self.cfg.eval.batch_size),
+                num_workers=int(self.cfg.data.num_workers),
+                tta=self.cfg.eval.tta,
+                absent_policy=str(self.cfg.eval.absent_classes),
+                autocast=self.autocast,
+                rank=self.dist.rank,
+                world_size=self.dist.world_size,
+            )
+        return self._evaluator
+
+    def evaluate(self):
+        """Per-dataset scores on the validation splits (all ranks take part)."""
+        progress = self._progress if (self.is_main and self.cfg.experiment.progress_bar) else None
+        return self.evaluator.evaluate(self.model, progress)
+
+    @staticmethod
+    def _progress(iterable: Iterable, desc: str, total: int) -> Iterable:
+        from tqdm.auto import tqdm
+
+        return tqdm(iterable, desc=desc, total=total, leave=False, dynamic_ncols=True)
+
+    @staticmethod
+    def mean_miou(scores: dict) -> float:
+        values = [s.miou for s in scores.values() if not math.isnan(s.miou)]
+        return float(np.mean(values)) if values else math.nan

@@ -1,0 +1,116 @@
+"""Sparse-convolution ops: the neighbour table of a stride-1 kernel and gather -> GEMM -> scatter.
+
+These are the thin typed wrappers around ``torch.ops.m3net.kernel_map_neighbors`` /
+``torch.ops.m3net.sparse_conv``; kernel maps themselves (pair lists in padded slots) are built by
+:mod:`m3net.sparse.kernel_map`, and the nn-style modules live in :mod:`m3net.sparse`.
+
+Conventions (identical on CPU and CUDA):
+- kernel offset ``k`` enumerates ``(dx, dy, dz)`` in ``[0, kernel_size)^3`` with ``dz`` fastest:
+  ``weight[k]`` is ``conv3d_weight[:, :, dx, dy, dz].T`` (weights are ``[K, Cin, Cout]``);
+- a stride-1 kernel centred on voxel ``o`` reads voxel ``o + dilation * (d - kernel_size // 2)``;
+- under autocast the op runs in the autocast dtype (fp16/bf16 GEMMs, fp32 accumulation of the
+  scatter); otherwise features and weight are promoted to a common dtype;
+- ``deterministic=True`` scatters slot by slot without atomics (bitwise reproducible); ``False``
+  lets CUDA scatter all slots in one atomic launch. The CPU backend is always deterministic.
+"""
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import torch
+from torch import Tensor
+
+from .voxel import HashTable
+
+if TYPE_CHECKING:  # pragma: no cover
+    from ..sparse.kernel_map import KernelMap
+
+__all__ = ["kernel_map_neighbors", "sparse_conv"]
+
+
+def kernel_map_neighbors(table: HashTable, out_coords: Tensor, kernel_size: int, dilation: int = 1) -> Tensor:
+    """Neighbour table ``nbr`` int32 ``[M, kernel_size**3]`` of a stride-1 convolution.
+
+    ``nbr[o, k]`` is the row (in ``table``) of the voxel at
+    ``out_coords[o] + dilation * (offset_k - kernel_size // 2)``, or -1 where there is none.
+    """
+    return torch.ops.m3net.kernel_map_neighbors.default(table.keys, table.values, out_coords, kernel_size, dilation)
+
+
+@torch.library.register_fake("m3net::kernel_map_neighbors")
+def _kernel_map_neighbors_fake(table_keys, table_values, out_coords, kernel_size, dilation):
+    return out_coords.new_empty((out_coords.shape[0], kernel_size**3), dtype=torch.int32)
+
+
+def _compute_dtype(feats: Tensor, weight: Tensor) -> torch.dtype:
+    device_type = feats.device.type
+    if torch.is_autocast_enabled(device_type):
+        return torch.get_autocast_dtype(device_type)
+    return torch.promote_types(feats.dtype, weight.dtype)
+
+
+def sparse_conv(feats: Tensor, weight: Tensor, kernel_map: "KernelMap", deterministic: bool = False) -> Tensor:
+    """Apply a sparse convolution: ``out[o] = sum_(i -> o, k) feats[i] @ weight[k]``.
+
+    Args:
+        feats: ``[kernel_map.num_in, Cin]`` input features.
+        weight: ``[K, Cin, Cout]`` (K = kernel volume), see the module docstring for the order.
+        kernel_map: the pairs, from :mod:`m3net.sparse.kernel_map` (``.transposed()`` for the
+            transposed convolution).
+        deterministic: scatter without atomics (bitwise reproducible on CUDA).
+
+    Returns:
+        ``[kernel_map.num_out, Cout]``. Differentiable in ``feats`` and ``weight``.
+    """
+    dtype = _compute_dtype(feats, weight)
+    m = kernel_map
+    return torch.ops.m3net.sparse_conv.default(
+        feats.to(dtype),
+        weight.to(dtype),
+        m.in_idx,
+        m.out_idx,
+        m.slot_kernel,
+        list(m.group_slots),
+        list(m.group_rows),
+        m.num_out,
+        m.identity_offset,
+        deterministic,
+    )
+
+
+@torch.library.register_fake("m3net::sparse_conv")
+def _sparse_conv_fake(feats, weight, in_idx, out_idx, slot_kernel, group_slots, group_rows, num_out,
+                      identity_offset, deterministic):
+    torch._check(weight.shape[1] == feats.shape[1], lambda: "m3net.sparse_conv: weight/feats channel mismatch")
+    return feats.new_empty((num_out, weight.shape[2]))
+
+
+@torch.library.register_fake("m3net::_sparse_conv_backward")
+def _sparse_conv_backward_fake(grad_out, feats, weight, in_idx, out_idx, slot_kernel, group_slots, group_rows,
+                               identity_offset, deterministic, output_mask):
+    grad_feats = feats.new_empty(feats.shape) if output_mask[0] else feats.new_empty((0,))
+    grad_weight = weight.new_empty(weight.shape) if output_mask[1] else weight.new_empty((0,))
+    return grad_feats, grad_weight
+
+
+def _sparse_conv_setup(ctx, inputs, output):
+    feats, weight, in_idx, out_idx, slot_kernel, group_slots, group_rows, num_out, identity_offset, det = inputs
+    ctx.layout = (group_slots, group_rows, identity_offset, det)
+    ctx.save_for_backward(feats, weight, in_idx, out_idx, slot_kernel)
+
+
+def _sparse_conv_backward(ctx, grad_out):
+    feats, weight, in_idx, out_idx, slot_kernel = ctx.saved_tensors
+    group_slots, group_rows, identity_offset, det = ctx.layout
+    mask = [ctx.needs_input_grad[0], ctx.needs_input_grad[1]]
+    grad_feats, grad_weight = torch.ops.m3net._sparse_conv_backward.default(
+        grad_out, feats, weight, in_idx, out_idx, slot_kernel, group_slots, group_rows, identity_offset, det, mask
+    )
+    return (
+        grad_feats if mask[0] else None,
+        grad_weight if mask[1] else None,
+        None, None, None, None, None, None, None, None,
+    )
+
+
+torch.library.register_autograd("m3net::sparse_conv", _sparse_conv_backward, setup_context=_sparse_conv_setup)

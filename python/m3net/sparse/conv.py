@@ -1,0 +1,131 @@
+"""nn-style sparse convolutions: submanifold, strided (down) and transposed (up).
+
+Weights are ``[K, Cin, Cout]`` with K = kernel_size**3 offsets in conv3d order (dz fastest):
+``weight[k] == conv3d.weight[:, :, dx, dy, dz].T`` and, for the transposed convolution,
+``weight[k] == conv_transpose3d.weight[:, :, dx, dy, dz]``.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor, nn
+
+from .backend import current_backend
+from .kernel_map import KernelMap
+from .tensor import SparseTensor
+
+__all__ = ["SparseConv3d", "SparseInverseConv3d", "SubMConv3d"]
+
+
+class _SparseConvBase(nn.Module):
+    """Weight, optional bias and the shared apply step of the three convolution kinds."""
+
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int, bias: bool,
+                 deterministic: bool | None) -> None:
+        super().__init__()
+        self.in_channels, self.out_channels, self.kernel_size = in_channels, out_channels, kernel_size
+        self.deterministic = deterministic
+        self.weight = nn.Parameter(torch.empty(kernel_size**3, in_channels, out_channels))
+        self.bias = nn.Parameter(torch.empty(out_channels)) if bias else None
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        # Same distribution as nn.Conv3d: kaiming-uniform(a=sqrt(5)) over fan_in = Cin * K.
+        fan_in = self.in_channels * self.kernel_size**3
+        bound = 1.0 / math.sqrt(fan_in) if fan_in > 0 else 0.0
+        nn.init.uniform_(self.weight, -bound, bound)
+        if self.bias is not None:
+            nn.init.uniform_(self.bias, -bound, bound)
+
+    def _apply_map(self, feats: Tensor, kernel_map: KernelMap, backend) -> Tensor:
+        deterministic = torch.are_deterministic_algorithms_enabled() if self.deterministic is None else self.deterministic
+        name = f"m3net::layer/{type(self).__name__}(k{self.kernel_size})"
+        with torch.profiler.record_function(name):
+            out = backend.conv(feats, self.weight, kernel_map, deterministic)
+        if self.bias is not None:
+            out = out + self.bias.to(out.dtype)
+        return out
+
+    def _check_input(self, x: SparseTensor) -> None:
+        if x.num_channels != self.in_channels:
+            raise ValueError(f"{type(self).__name__}: expected {self.in_channels} input channels, got {x.num_channels}")
+
+    def extra_repr(self) -> str:
+        return f"{self.in_channels}, {self.out_channels}, kernel_size={self.kernel_size}, bias={self.bias is not None}"
+
+
+class SubMConv3d(_SparseConvBase):
+    """Submanifold convolution: outputs exactly at the input voxels (odd kernel, stride 1).
+
+    Matches ``conv3d(padding=dilation * (k // 2))`` evaluated at the active voxels with zeros
+    elsewhere. Layers with the same (stride, kernel, dilation) share one kernel map.
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 3, dilation: int = 1,
+                 bias: bool = False, deterministic: bool | None = None) -> None:
+        if kernel_size % 2 != 1:
+            raise ValueError(f"SubMConv3d needs an odd kernel_size, got {kernel_size}")
+        self.dilation = dilation
+        super().__init__(in_channels, out_channels, kernel_size, bias, deterministic)
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        self._check_input(x)
+        backend = current_backend()
+        with torch.profiler.record_function(f"m3net::layer/{type(self).__name__}(k{self.kernel_size})"):
+            kernel_map = x.cache.submanifold(x.stride, self.kernel_size, self.dilation, backend)
+        return x.replace_feats(self._apply_map(x.feats, kernel_map, backend))
+
+    def extra_repr(self) -> str:
+        return super().extra_repr() + (f", dilation={self.dilation}" if self.dilation != 1 else "")
+
+
+class SparseConv3d(_SparseConvBase):
+    """Strided convolution with ``kernel_size == stride`` (default 2): downsamples by ``stride``.
+
+    Output voxels are ``unique(floor(coords / stride))`` per sample (a tensor of stride ``s``
+    becomes one of stride ``s * stride``); matches ``conv3d(kernel_size=stride, stride=stride)``
+    at the output voxels.
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 2, stride: int = 2,
+                 bias: bool = False, deterministic: bool | None = None) -> None:
+        if kernel_size != stride or stride < 2:
+            raise ValueError(
+                f"SparseConv3d supports kernel_size == stride >= 2 (got kernel_size={kernel_size}, stride={stride}); "
+                "use SubMConv3d for stride-1 convolutions"
+            )
+        self.stride = stride
+        super().__init__(in_channels, out_channels, kernel_size, bias, deterministic)
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        self._check_input(x)
+        backend = current_backend()
+        with torch.profiler.record_function(f"m3net::layer/{type(self).__name__}(k{self.kernel_size})"):
+            kernel_map = x.cache.downsample(x.stride, self.stride, backend)
+        coarse_stride = x.stride * self.stride
+        feats = self._apply_map(x.feats, kernel_map, backend)
+        return x.with_level(x.cache.coords_at(coarse_stride), feats, coarse_stride)
+
+
+class SparseInverseConv3d(_SparseConvBase):
+    """Transposed convolution back to the finer level (kernel_size == stride, default 2).
+
+    Reuses the kernel map of the strided convolution that produced this level, read backwards,
+    and outputs exactly the finer level's voxels (in its row order, ready for a skip concat).
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 2, bias: bool = False,
+                 deterministic: bool | None = None) -> None:
+        if kernel_size < 2:
+            raise ValueError(f"SparseInverseConv3d needs kernel_size >= 2, got {kernel_size}")
+        super().__init__(in_channels, out_channels, kernel_size, bias, deterministic)
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        self._check_input(x)
+        backend = current_backend()
+        with torch.profiler.record_function(f"m3net::layer/{type(self).__name__}(k{self.kernel_size})"):
+            kernel_map = x.cache.upsample(x.stride, self.kernel_size, backend)
+        fine_stride = x.stride // self.kernel_size
+        feats = self._apply_map(x.feats, kernel_map, backend)
+        return x.with_level(x.cache.coords_at(fine_stride), feats, fine_stride)

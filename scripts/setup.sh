@@ -1,0 +1,51 @@
+#!/usr/bin/env bash
+# One-step setup for a fresh machine: a virtual environment in .venv with torch and the build
+# tools, then m3net built and installed into it (editable). Idempotent: a second run reuses the venv
+# and the CMake build directory and skips the build when no C++/CMake input changed.
+#   TORCH_SPEC   torch requirement to install (default: torch==2.13.0, the CPU build on this workplace)
+#   M3NET_CUDA   ON | OFF | AUTO (default AUTO: CUDA kernels when nvcc and a CUDA torch are present)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+PYTHON=${PYTHON:-python3}
+TORCH_SPEC=${TORCH_SPEC:-torch==2.13.0}
+VENV=.venv
+PIP="$VENV/bin/pip"
+
+if [ ! -x "$VENV/bin/python" ]; then
+  echo "[setup] creating $VENV with $($PYTHON --version)"
+  "$PYTHON" -m venv "$VENV"
+fi
+
+requirements=("$TORCH_SPEC" numpy pyyaml tqdm tensorboard pytest scikit-build-core pybind11 ninja)
+# CMake >= 3.24 is needed; take the PyPI one when the system's is missing or older.
+if ! cmake --version 2>/dev/null | awk 'NR==1{split($3,v,"."); exit !(v[1]>3 || (v[1]==3 && v[2]>=24))}'; then
+  requirements+=("cmake>=3.24")
+fi
+if ! "$VENV/bin/python" - "${requirements[@]}" <<'PY' 2>/dev/null; then
+import sys
+from importlib.metadata import version, PackageNotFoundError
+import re
+for req in sys.argv[1:]:
+    name = re.split(r"[=<>!]", req)[0]
+    try:
+        installed = version(name)
+    except PackageNotFoundError:
+        sys.exit(1)
+    if "==" in req and installed.split("+")[0] != req.split("==")[1]:
+        sys.exit(1)
+PY
+  echo "[setup] installing: ${requirements[*]}"
+  "$PIP" install -q "${requirements[@]}"
+fi
+
+# Rebuild only when a build input changed (or the extension is missing).
+stamp="$VENV/.m3net-build-stamp"
+inputs=$( (find csrc cmake -type f -print0 | sort -z | xargs -0 sha1sum; sha1sum CMakeLists.txt pyproject.toml; \
+           echo "M3NET_CUDA=${M3NET_CUDA:-AUTO}"; "$VENV/bin/python" -c 'import torch; print(torch.__version__)') | sha1sum)
+if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$inputs" ] || ! "$VENV/bin/python" -c "import m3net" 2>/dev/null; then
+  echo "[setup] building m3net (build dir: build/)"
+  "$PIP" install -q --no-build-isolation --no-deps -e .
+  echo "$inputs" > "$stamp"
+fi
+"$VENV/bin/python" -c "import m3net; print(f'[setup] m3net {m3net.__version__} ready (torch {m3net.build_info.TORCH_VERSION}, CUDA kernels: {m3net.WITH_CUDA})')"

@@ -275,3 +275,22 @@ def test_torch_compile_fullgraph_smoke():
     with torch._dynamo.config.patch(capture_dynamic_output_shape_ops=True):
         compiled = torch.compile(voxel_mean_features, fullgraph=True, backend="aot_eager")
         torch.testing.assert_close(compiled(points), voxel_mean_features(points))
+
+
+def test_hash_layout_is_canonical(device):
+    """Ordered insertion: the key layout depends only on the key set, not on row order or threads."""
+    coords = _unique_coords(6000, seed=3).to(device)
+    perm = torch.randperm(coords.shape[0], generator=torch.Generator().manual_seed(0)).to(device)
+    keys_a, values_a = torch.ops.m3net.hash_build(coords)
+    keys_b, values_b = torch.ops.m3net.hash_build(coords[perm])
+    assert torch.equal(keys_a, keys_b)
+    # Values are row ids of the respective inputs: the same slot holds the same coordinate.
+    filled = keys_a >= 0
+    assert torch.equal(perm[values_b[filled]], values_a[filled])
+    if device == "cpu":
+        threads = torch.get_num_threads()
+        try:
+            torch.set_num_threads(1)
+            assert torch.equal(torch.ops.m3net.hash_build(coords)[0], keys_a)
+        finally:
+            torch.set_num_threads(threads)

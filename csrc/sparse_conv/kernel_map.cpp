@@ -2,7 +2,6 @@
 // probed in the voxel hash table of the input coordinates.
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
-#include <ATen/record_function.h>
 #include <torch/library.h>
 
 #include "sparse_conv.h"
@@ -12,7 +11,6 @@ namespace {
 
 at::Tensor kernel_map_neighbors_cpu(const at::Tensor& keys_in, const at::Tensor& values_in,
                                     const at::Tensor& out_coords_in, int64_t kernel_size, int64_t dilation) {
-  RECORD_FUNCTION("m3net::kernel_map", std::vector<c10::IValue>());
   check_kernel_map_neighbors_inputs(keys_in, values_in, out_coords_in, kernel_size, dilation);
   const auto keys = keys_in.contiguous(), values = values_in.contiguous();
   const auto coords = out_coords_in.contiguous();

@@ -1,7 +1,6 @@
 // Kernel-map building on CUDA: the neighbour table of a stride-1 (submanifold) convolution,
 // probed in the GPU voxel hash table (the same table_lookup as the CPU backend).
 #include <ATen/ATen.h>
-#include <ATen/record_function.h>
 #include <c10/cuda/CUDAException.h>
 #include <c10/cuda/CUDAGuard.h>
 #include <c10/cuda/CUDAStream.h>
@@ -37,7 +36,6 @@ __global__ void kernel_map_neighbors_kernel(const int64_t* __restrict__ keys, co
 
 at::Tensor kernel_map_neighbors_cuda(const at::Tensor& keys_in, const at::Tensor& values_in,
                                      const at::Tensor& out_coords_in, int64_t kernel_size, int64_t dilation) {
-  RECORD_FUNCTION("m3net::kernel_map", std::vector<c10::IValue>());
   check_kernel_map_neighbors_inputs(keys_in, values_in, out_coords_in, kernel_size, dilation);
   const c10::cuda::CUDAGuard device_guard(out_coords_in.device());
   const auto keys = keys_in.contiguous(), values = values_in.contiguous();

@@ -7,11 +7,14 @@
 //
 //   rows [0, Q) = group 0: slot 0 | slot 1 | ... | group 1: slot | slot | ...
 //
-// Convolution = gather(feats by in_idx) -> per-group bmm with the slots' weights -> scatter-add
-// by out_idx. Only the gather and the scatter are backend kernels (RowKernels); the GEMMs go
-// through ATen (cuBLAS tensor cores on CUDA, MKL/OpenBLAS on CPU). Within one slot the map is
-// injective in both directions, so a per-slot scatter never collides: that is the deterministic
-// path (no atomics). The CUDA backend can instead scatter every slot in one launch with atomics.
+// Convolution = gather(feats by in_idx) -> per-group bmm with the slots' weights -> reduce the
+// product rows into their output rows. Only the gather and the reduction are backend kernels
+// (RowKernels); the GEMMs go through ATen (cuBLAS tensor cores on CUDA, BLAS on CPU).
+//
+// The reduction is output-stationary by default: a CSR list per output row (out_ptr/out_pos,
+// product rows in a fixed order) is summed in registers (fp32 for half types) together with the
+// identity term and written once -- deterministic, no atomics, no wide temporary. The CUDA
+// backend can instead scatter all product rows with float atomics (deterministic=false).
 //
 // An optional identity offset (the centre of a submanifold kernel, which maps every row to
 // itself) is not stored as pairs: it is one plain GEMM out = feats @ weight[identity_offset].
@@ -32,18 +35,18 @@ namespace m3net {
 
 constexpr int64_t kMaxKernelSize = 7;  // kernel volume <= 343 offsets
 
-// The two backend primitives of the gather -> GEMM -> scatter pipeline.
+// The backend primitives of the gather -> GEMM -> reduce pipeline.
 struct RowKernels {
   // dst[q] = src[idx[q]] for idx[q] >= 0, zeros for idx[q] == -1. src [N, C] contiguous,
   // idx int32 [Q]; returns [Q, C] of src's dtype.
   at::Tensor (*gather)(const at::Tensor& src, const at::Tensor& idx);
-  // acc[idx[q]] += src[q] for q in [begin, end) with idx[q] >= 0. acc may be a wider float type
-  // than src. With atomic == false the caller guarantees that the rows of [begin, end) hit
-  // distinct acc rows (one slot).
-  void (*scatter_add)(const at::Tensor& src, const at::Tensor& idx, at::Tensor& acc, int64_t begin,
-                      int64_t end, bool atomic);
-  // Whether scatter_add may be called with atomic == true (one launch over all slots).
-  bool has_atomic_scatter;
+  // out[r] = base[r] + sum_{j in [ptr[r], ptr[r+1])} src[pos[j]] (accumulated in opmath type),
+  // r in [0, rows); base may be undefined (zeros). src [Q, C]; returns [rows, C] of src's dtype.
+  at::Tensor (*reduce)(const at::Tensor& src, const at::Tensor& ptr, const at::Tensor& pos,
+                       const at::Tensor& base, int64_t rows);
+  // acc[idx[q]] += src[q] for every q with idx[q] >= 0, with atomics (acc: opmath dtype).
+  // nullptr where the backend has no atomic path (then `reduce` is always used).
+  void (*atomic_scatter_add)(const at::Tensor& src, const at::Tensor& idx, at::Tensor& acc);
 };
 
 // The slot/group layout of a kernel map's pair lists (see the file comment).
@@ -95,21 +98,26 @@ inline int64_t kernel_volume(int64_t kernel_size) { return kernel_size * kernel_
 // Validation shared by the forward and backward (no device synchronisation: index values are
 // trusted to come from the kernel-map builder; the CPU kernels additionally bound-check them and
 // the CUDA kernels assert).
-void check_sparse_conv_inputs(const at::Tensor& feats, const at::Tensor& weight, const at::Tensor& in_idx,
-                              const at::Tensor& out_idx, const at::Tensor& slot_kernel,
+// The pair lists of one kernel map, as the ops receive them.
+struct PairLists {
+  at::Tensor in_idx, out_idx;  // int32 [Q]: input / output row of each pair row, -1 = padding
+  at::Tensor in_ptr, in_pos;   // CSR by input row: int64 [num_in + 1], int32 [P] pair rows
+  at::Tensor out_ptr, out_pos; // CSR by output row: int64 [num_out + 1], int32 [P]
+  at::Tensor slot_kernel;      // int64 [S]
+};
+
+void check_sparse_conv_inputs(const at::Tensor& feats, const at::Tensor& weight, const PairLists& pairs,
                               const SlotLayout& layout, int64_t num_out, int64_t identity_offset,
                               const char* op);
 
-at::Tensor sparse_conv_forward(const at::Tensor& feats, const at::Tensor& weight, const at::Tensor& in_idx,
-                               const at::Tensor& out_idx, const at::Tensor& slot_kernel,
+at::Tensor sparse_conv_forward(const at::Tensor& feats, const at::Tensor& weight, const PairLists& pairs,
                                at::IntArrayRef group_slots, at::IntArrayRef group_rows, int64_t num_out,
                                int64_t identity_offset, bool deterministic, const RowKernels& kernels);
 
 std::tuple<at::Tensor, at::Tensor> sparse_conv_backward(
-    const at::Tensor& grad_out, const at::Tensor& feats, const at::Tensor& weight, const at::Tensor& in_idx,
-    const at::Tensor& out_idx, const at::Tensor& slot_kernel, at::IntArrayRef group_slots,
-    at::IntArrayRef group_rows, int64_t identity_offset, bool deterministic, std::array<bool, 2> output_mask,
-    const RowKernels& kernels);
+    const at::Tensor& grad_out, const at::Tensor& feats, const at::Tensor& weight, const PairLists& pairs,
+    at::IntArrayRef group_slots, at::IntArrayRef group_rows, int64_t identity_offset, bool deterministic,
+    std::array<bool, 2> output_mask, const RowKernels& kernels);
 
 // Accumulation dtype of the scatter: float for half/bfloat16 features, else the features' own.
 inline at::ScalarType accumulate_dtype(at::ScalarType t) {

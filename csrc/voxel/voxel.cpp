@@ -254,32 +254,46 @@ std::tuple<at::Tensor, at::Tensor> hash_build_cpu(const at::Tensor& coords_in) {
   int64_t* vp = values.data_ptr<int64_t>();
   const int32_t* c = coords.data_ptr<int32_t>();
   std::atomic<int64_t> first_bad{m}, first_duplicate{m};
-  const uint64_t mask = static_cast<uint64_t>(capacity - 1);
+  auto cas = [](int64_t* addr, int64_t expected, int64_t desired) {
+    __atomic_compare_exchange_n(addr, &expected, desired, false, __ATOMIC_RELAXED, __ATOMIC_RELAXED);
+    return expected;  // the previous value, as CUDA's atomicCAS returns it
+  };
+  auto row_key = [&](int64_t r, int64_t* key) {
+    const int32_t* row = c + 4 * r;
+    if (row[0] < 0 || row[0] > kBatchMax || !coord_in_range(row[1]) || !coord_in_range(row[2]) || !coord_in_range(row[3])) {
+      return false;
+    }
+    *key = pack_key(row[0], row[1], row[2], row[3]);
+    return true;
+  };
+  // Ordered insertion makes the layout independent of thread timing (see hash.h); values go in a
+  // second pass, and a third verifies each row owns its slot (duplicates that raced past pass 1).
   at::parallel_for(0, m, 4096, [&](int64_t begin, int64_t end) {
     for (int64_t r = begin; r < end; ++r) {
-      const int32_t* row = c + 4 * r;
-      if (row[0] < 0 || row[0] > kBatchMax || !coord_in_range(row[1]) || !coord_in_range(row[2]) ||
-          !coord_in_range(row[3])) {
+      int64_t key;
+      if (!row_key(r, &key)) {
         atomic_min(first_bad, r);
-        continue;
-      }
-      const int64_t key = pack_key(row[0], row[1], row[2], row[3]);
-      uint64_t slot = hash_key(key) & mask;
-      while (true) {
-        int64_t expected = kEmptyKey;
-        if (__atomic_compare_exchange_n(kp + slot, &expected, key, false, __ATOMIC_RELAXED,
-                                        __ATOMIC_RELAXED)) {
-          vp[slot] = r;
-          break;
-        }
-        if (expected == key) {
-          atomic_min(first_duplicate, r);
-          break;
-        }
-        slot = (slot + 1) & mask;
+      } else if (!table_insert_ordered(kp, capacity, key, cas)) {
+        atomic_min(first_duplicate, r);
       }
     }
   });
+  if (first_bad.load() == m) {
+    for (const bool verify : {false, true}) {
+      at::parallel_for(0, m, 4096, [&](int64_t begin, int64_t end) {
+        for (int64_t r = begin; r < end; ++r) {
+          int64_t key;
+          row_key(r, &key);
+          const int64_t slot = table_find_slot(kp, capacity, key);
+          if (!verify) {
+            vp[slot] = r;
+          } else if (vp[slot] != r) {
+            atomic_min(first_duplicate, r);
+          }
+        }
+      });
+    }
+  }
   if (const int64_t r = first_bad.load(); r < m) {
     TORCH_CHECK_VALUE(false, op, ": row ", r, " (", c[4 * r], ", ", c[4 * r + 1], ", ", c[4 * r + 2],
                       ", ", c[4 * r + 3], ") is outside the key range (b in [0, ", kBatchMax,

@@ -39,7 +39,7 @@ __device__ __forceinline__ bool table_insert(int64_t* keys, int64_t capacity, in
   }
 }
 
-__device__ __forceinline__ int64_t table_find_slot(const int64_t* keys, int64_t capacity, int64_t key) {
+__device__ __forceinline__ int64_t find_present_slot(const int64_t* keys, int64_t capacity, int64_t key) {
   const uint64_t mask = static_cast<uint64_t>(capacity - 1);
   uint64_t slot = hash_key(key) & mask;
   while (keys[slot] != key) slot = (slot + 1) & mask;  // only called for keys known to be present
@@ -93,7 +93,7 @@ __global__ void voxel_assign_kernel(const int64_t* __restrict__ sorted_keys, int
   const int64_t i = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
   if (i >= m) return;
   const int64_t key = sorted_keys[i];
-  table_values[table_find_slot(table_keys, capacity, key)] = i;
+  table_values[find_present_slot(table_keys, capacity, key)] = i;
   unpack_key(key, coords + 4 * i);
 }
 
@@ -102,7 +102,7 @@ __global__ void voxel_map_points_kernel(const int64_t* __restrict__ point_keys, 
                                         int64_t* __restrict__ point2voxel, int64_t* __restrict__ counts) {
   const int64_t i = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
   if (i >= n) return;
-  const int64_t v = table_values[table_find_slot(table_keys, capacity, point_keys[i])];
+  const int64_t v = table_values[find_present_slot(table_keys, capacity, point_keys[i])];
   point2voxel[i] = v;
   atomicAdd(reinterpret_cast<unsigned long long*>(counts + v), 1ULL);  // integer: order-independent
 }
@@ -165,19 +165,47 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> voxelize_cuda(const at::Tensor& p
   return {coords, point2voxel, counts};
 }
 
-__global__ void hash_build_kernel(const int32_t* __restrict__ coords, int64_t m, int64_t* __restrict__ keys,
-                                  int64_t* __restrict__ values, int64_t capacity, int* __restrict__ status) {
-  const int64_t r = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
-  if (r >= m) return;
+struct DeviceCas {
+  __device__ int64_t operator()(int64_t* addr, int64_t expected, int64_t desired) const {
+    return static_cast<int64_t>(atomicCAS(reinterpret_cast<unsigned long long*>(addr),
+                                          static_cast<unsigned long long>(expected),
+                                          static_cast<unsigned long long>(desired)));
+  }
+};
+
+__device__ __forceinline__ bool row_key(const int32_t* coords, int64_t r, int64_t* key) {
   const int32_t* row = coords + 4 * r;
   if (row[0] < 0 || row[0] > kBatchMax || !coord_in_range(row[1]) || !coord_in_range(row[2]) || !coord_in_range(row[3])) {
+    return false;
+  }
+  *key = pack_key(row[0], row[1], row[2], row[3]);
+  return true;
+}
+
+// Phase 1: keys only, ordered insertion (deterministic layout). Phase 2: values. Phase 3: verify
+// that every row owns its slot (catches duplicates that raced past phase 1's check).
+__global__ void hash_insert_kernel(const int32_t* __restrict__ coords, int64_t m, int64_t* __restrict__ keys,
+                                   int64_t capacity, int* __restrict__ status) {
+  const int64_t r = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
+  if (r >= m) return;
+  int64_t key;
+  if (!row_key(coords, r, &key)) {
     atomicOr(status, kErrOverflow);
     return;
   }
-  int64_t slot;
-  if (table_insert(keys, capacity, pack_key(row[0], row[1], row[2], row[3]), &slot)) {
+  if (!table_insert_ordered(keys, capacity, key, DeviceCas{})) atomicOr(status, kErrDuplicate);
+}
+
+__global__ void hash_values_kernel(const int32_t* __restrict__ coords, int64_t m, const int64_t* __restrict__ keys,
+                                   int64_t* __restrict__ values, int64_t capacity, bool verify, int* __restrict__ status) {
+  const int64_t r = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
+  if (r >= m) return;
+  int64_t key;
+  if (!row_key(coords, r, &key)) return;
+  const int64_t slot = table_find_slot(keys, capacity, key);
+  if (!verify) {
     values[slot] = r;
-  } else {
+  } else if (values[slot] != r) {
     atomicOr(status, kErrDuplicate);
   }
 }
@@ -194,9 +222,14 @@ std::tuple<at::Tensor, at::Tensor> hash_build_cuda(const at::Tensor& coords_in) 
   if (m == 0) return {keys, values};
   auto status = at::zeros({1}, coords.options().dtype(at::kInt));
   auto stream = c10::cuda::getCurrentCUDAStream();
-  hash_build_kernel<<<blocks_for(m), kThreads, 0, stream>>>(coords.data_ptr<int32_t>(), m, keys.data_ptr<int64_t>(),
-                                                            values.data_ptr<int64_t>(), capacity, status.data_ptr<int>());
+  const int32_t* c = coords.data_ptr<int32_t>();
+  hash_insert_kernel<<<blocks_for(m), kThreads, 0, stream>>>(c, m, keys.data_ptr<int64_t>(), capacity, status.data_ptr<int>());
   C10_CUDA_KERNEL_LAUNCH_CHECK();
+  for (const bool verify : {false, true}) {
+    hash_values_kernel<<<blocks_for(m), kThreads, 0, stream>>>(c, m, keys.data_ptr<int64_t>(), values.data_ptr<int64_t>(),
+                                                               capacity, verify, status.data_ptr<int>());
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  }
   if (status.item<int>() != 0) {
     hash_build_cpu(coords.cpu());  // raises naming the offending row
     TORCH_CHECK(false, "m3net.hash_build: invalid coordinates flagged on the GPU");

@@ -56,6 +56,44 @@ inline int64_t table_capacity(int64_t n) {
   return cap;
 }
 
+// Insert a key with "ordered" linear probing: along a probe run, a smaller key displaces a larger
+// one, which then continues probing. The final layout equals sequential insertion in increasing key
+// order, whatever order the threads ran in, so a table built in parallel is bitwise deterministic
+// (Shun & Blelloch, "Phase-concurrent hash tables for determinism", SPAA 2014). Valid for sets of
+// DISTINCT keys; returns false if `key` was found already present. `cas(addr, expected, desired)`
+// returns the previous value (atomicCAS on CUDA, __atomic_compare_exchange on the CPU).
+template <typename Cas>
+M3NET_HD bool table_insert_ordered(int64_t* keys, int64_t capacity, int64_t key, Cas cas) {
+  const uint64_t mask = static_cast<uint64_t>(capacity - 1);
+  uint64_t slot = hash_key(key) & mask;
+  const int64_t original = key;
+  while (true) {
+    const int64_t current = *static_cast<volatile const int64_t*>(keys + slot);  // re-read every time
+    if (current == key) return key != original;  // the original key already present: a duplicate
+    if (current == kEmptyKey || current > key) {
+      if (cas(keys + slot, current, key) == current) {
+        if (current == kEmptyKey) return true;
+        key = current;  // carry the displaced (larger) key onwards
+      }
+      continue;  // re-read this slot: it now holds a smaller key (advance) or changed under us (retry)
+    }
+    slot = (slot + 1) & mask;
+  }
+}
+
+// Slot holding `key`, or -1. Stops at the first empty slot.
+M3NET_HD int64_t table_find_slot(const int64_t* keys, int64_t capacity, int64_t key) {
+  const uint64_t mask = static_cast<uint64_t>(capacity - 1);
+  uint64_t slot = hash_key(key) & mask;
+  for (int64_t probe = 0; probe < capacity; ++probe) {
+    const int64_t k = keys[slot];
+    if (k == key) return static_cast<int64_t>(slot);
+    if (k == kEmptyKey) return -1;
+    slot = (slot + 1) & mask;
+  }
+  return -1;
+}
+
 // Probe for `key`; returns its value or -1. Stops at the first empty slot.
 M3NET_HD int64_t table_lookup(const int64_t* keys, const int64_t* values, int64_t capacity,
                               int64_t key) {

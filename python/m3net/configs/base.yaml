@@ -22,7 +22,7 @@ data:
     num_train: 60
     num_val: 12
     seed: 0
-    with_images: false
+    with_images: true     # the nuScenes reader needs the camera files (and feature alignment will)
   train_split: train
   val_split: val
   # Relative sampling weight of each dataset; batches mix datasets unless mix_batches is false.

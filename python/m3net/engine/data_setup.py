@@ -7,6 +7,9 @@ feature keys, label space) is collected in :class:`DataSetup` and stored in ever
 from __future__ import annotations
 
 import os
+import shutil
+import tempfile
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -61,33 +64,62 @@ def dataset_info(name: str, key: str, default: Any = None) -> Any:
     return default if value is None else value
 
 
+SYNTHETIC_DATASETS = ("semantickitti", "nuscenes", "waymo")
+
+
 def synthetic_root(data_cfg: Mapping[str, Any]) -> Path:
-    """Where the synthetic benchmark lives (``$M3NET_SYNTHETIC_ROOT`` wins over the config)."""
-    return Path(os.environ.get("M3NET_SYNTHETIC_ROOT") or data_cfg["synthetic"]["root"]).expanduser()
+    """The folder of the synthetic benchmark this config asks for.
+
+    ``<data.synthetic.root>/train<N>-val<M>-seed<S>[-img]`` (``$M3NET_SYNTHETIC_ROOT`` replaces the
+    base folder): one folder per generation setting, so changing scan counts never mixes data.
+    """
+    syn = data_cfg["synthetic"]
+    base = Path(os.environ.get("M3NET_SYNTHETIC_ROOT") or syn["root"]).expanduser()
+    images = "-img" if syn.get("with_images", False) else ""
+    return base / f"train{int(syn['num_train'])}-val{int(syn['num_val'])}-seed{int(syn['seed'])}{images}"
 
 
 def ensure_synthetic_data(data_cfg: Mapping[str, Any], datasets: Sequence[str], log=print) -> Path:
-    """Generate the synthetic datasets that are missing under the synthetic root; return the root."""
-    root = synthetic_root(data_cfg)
-    missing = [name for name in datasets if not (root / name).is_dir()]
-    if missing:
-        syn = data_cfg["synthetic"]
-        if not syn.get("generate_if_missing", True):
-            raise DatasetRootError(
-                f"synthetic data for {missing} not found under {root} and data.synthetic.generate_if_missing is false; "
-                f"run `m3net-synth` or set data.roots.<dataset>=/path/to/dataset"
-            )
-        from m3net.data.synthetic import generate
+    """Make sure the synthetic benchmark exists (generating it if allowed); return its folder.
 
-        log(f"generating synthetic data for {missing} under {root} ({syn['num_train']} train + {syn['num_val']} val scans each)")
-        generate(
-            root,
-            datasets=tuple(missing),
-            num_train=int(syn["num_train"]),
-            num_val=int(syn["num_val"]),
-            seed=int(syn["seed"]),
-            with_images=bool(syn.get("with_images", False)),
+    The three synthetic sensors are always generated together, in a temporary folder renamed into
+    place at the end: an interrupted generation never leaves a half-written benchmark behind, and
+    ``synthetic_meta.json`` (written last by the generator) marks a complete one.
+    """
+    unsupported = sorted(set(datasets) - set(SYNTHETIC_DATASETS))
+    if unsupported:
+        raise DatasetRootError(
+            f"no synthetic generator for {unsupported}: set data.roots.<dataset>=/path/to/dataset "
+            f"(synthetic data exists for {', '.join(SYNTHETIC_DATASETS)})"
         )
+    root = synthetic_root(data_cfg)
+    if (root / "synthetic_meta.json").is_file():
+        return root
+    syn = data_cfg["synthetic"]
+    if not syn.get("generate_if_missing", True):
+        raise DatasetRootError(
+            f"synthetic benchmark not found at {root} and data.synthetic.generate_if_missing is false; "
+            f"run `m3net-synth` or set data.roots.<dataset>=/path/to/dataset"
+        )
+    from m3net.data.synthetic import generate
+
+    log(f"generating the synthetic benchmark ({syn['num_train']} train + {syn['num_val']} val scans per sensor) in {root}")
+    start = time.perf_counter()
+    root.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{root.name}.", dir=root.parent))
+    try:
+        generate(staging, datasets=SYNTHETIC_DATASETS, num_train=int(syn["num_train"]), num_val=int(syn["num_val"]),
+                 seed=int(syn["seed"]), with_images=bool(syn.get("with_images", False)))
+        try:
+            os.replace(staging, root)
+        except OSError:  # someone else finished first (or left an incomplete folder)
+            if not (root / "synthetic_meta.json").is_file():
+                raise
+            shutil.rmtree(staging, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    log(f"synthetic benchmark ready in {time.perf_counter() - start:.0f} s")
     return root
 
 

@@ -8,12 +8,9 @@ from __future__ import annotations
 import json
 import math
 import sys
-import time
 import warnings
-from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
-from m3net.engine.checkpoint import save_checkpoint
 from m3net.metrics import format_scores_table
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -87,7 +84,8 @@ class LoggerHook(Hook):
             terms = " ".join(f"{k}={v:.4f}" for k, v in mean.items() if k.startswith("loss"))
             trainer.log(
                 f"epoch {trainer.epoch + 1} iter {trainer.iter_in_epoch}/{trainer.iters_per_epoch} step {trainer.global_step} "
-                f"{terms} lr={mean['lr']:.3e} scans/s={mean['scans_per_s']:.2f}",
+                f"{terms} lr={mean['lr']:.3e} scans/s={len(self.window) * trainer.batch_size * trainer.dist.world_size / max(sum(o['data_s'] + o['step_s'] for o in self.window), 1e-9):.2f} "
+                f"(data {mean['data_s']:.2f} s + step {mean['step_s']:.2f} s per iteration)",
                 echo=not trainer.cfg.experiment.progress_bar,
             )
         self.window.clear()

@@ -80,16 +80,22 @@ class Trainer:
         seed_everything(int(cfg.experiment.seed))
 
         resume_state = load_checkpoint(resume, map_location="cpu") if resume else None
+        self._log_file: Path | None = None
+        self._pending_log: list[str] = []  # lines logged before the run folder exists
+        self.log(f"m3net {m3net.__version__}, torch {torch.__version__}, device {self._device_name()}, "
+                 f"world size {self.dist.world_size}", echo=True)
+        # Data first: a missing dataset root or bad data setting fails before any run folder exists.
+        self.setup = self._build_data(resume_state)
         self.run_dir = self._make_run_dir(run_dir, resume)
         self.checkpoint_dir = self.run_dir / "checkpoints"
-        self._log_file = self.run_dir / "train.log"
         self._metrics_file = self.run_dir / "metrics.jsonl"
         if self.is_main:
             save_config(cfg, self.run_dir / "config.yaml")
-            self.log(f"m3net {m3net.__version__}, torch {torch.__version__}, device {self._device_name()}, "
-                     f"world size {self.dist.world_size}; run folder {self.run_dir}", echo=True)
-
-        self.setup = self._build_data(resume_state)
+            self._log_file = self.run_dir / "train.log"
+            with self._log_file.open("a") as handle:
+                handle.writelines(self._pending_log)
+            self._pending_log.clear()
+            self.log(f"run folder {self.run_dir}", echo=True)
         train_cfg = cfg.train
         self.train_set = self.setup.joint_dataset(
             cfg.data.train_split,
@@ -155,12 +161,13 @@ class Trainer:
                 self.log(f"resumed from {resume} at epoch {self.epoch} iteration {self.iter_in_epoch} (step {self.global_step})", echo=True)
 
         tensorboard = TensorBoardHook(train_cfg.log_interval, enabled=bool(cfg.experiment.tensorboard))
+        # Order matters at epoch/run end: evaluate, then checkpoint (best.pt), then close TensorBoard.
         self.hooks: list[Hook] = [
             ProgressHook(enabled=bool(cfg.experiment.progress_bar)),
             LoggerHook(train_cfg.log_interval),
-            tensorboard,
             EvalHook(train_cfg.eval_interval, tensorboard),
             CheckpointHook(train_cfg.checkpoint_interval, train_cfg.checkpoint_every_iters, train_cfg.keep_checkpoints),
+            tensorboard,
             *extra_hooks,
         ]
 
@@ -208,9 +215,12 @@ class Trainer:
         """Append to ``train.log`` (rank 0) and optionally print (without breaking tqdm bars)."""
         if not self.is_main:
             return
-        stamp = datetime.now().strftime("%Y-%m-%d %H:%M:%S")
-        with self._log_file.open("a") as handle:
-            handle.write(f"[{stamp}] {message}\n")
+        line = f"[{datetime.now().strftime('%Y-%m-%d %H:%M:%S')}] {message}\n"
+        if self._log_file is None:
+            self._pending_log.append(line)
+        else:
+            with self._log_file.open("a") as handle:
+                handle.write(line)
         if echo:
             from tqdm.auto import tqdm
 
@@ -301,9 +311,12 @@ class Trainer:
             self._call_hooks("before_epoch")
             tick = time.perf_counter()
             for batch in self.loader:
+                loaded = time.perf_counter()
                 outputs = self.train_step(batch)
                 now = time.perf_counter()
                 self.train_seconds += now - tick
+                outputs["data_s"] = loaded - tick  # time waiting for the loader
+                outputs["step_s"] = now - loaded
                 outputs["scans_per_s"] = global_batch / max(now - tick, 1e-9)
                 tick = now
                 self.iter_in_epoch += 1

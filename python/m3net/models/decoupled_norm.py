@@ -86,7 +86,8 @@ class DecoupledBatchNorm(nn.Module):
             domain = torch.zeros(feats.shape[0], dtype=torch.long, device=feats.device)
         else:
             domain = domain.to(device=feats.device, dtype=torch.long)
-        x = feats.float()
+        # Statistics in at least float32 (fp16 sums overflow / lose precision under AMP).
+        x = feats.float() if feats.dtype in (torch.float16, torch.bfloat16) else feats
         if self.training:
             mean, var = self._batch_statistics(x, domain)
         else:

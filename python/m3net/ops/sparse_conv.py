@@ -93,9 +93,18 @@ def _sparse_conv_backward_fake(grad_out, feats, weight, in_idx, out_idx, slot_ke
     return grad_feats, grad_weight
 
 
+def layer_kind(kernel_volume: int, identity_offset: int, num_in: int, num_out: int) -> str:
+    """Profiler label of a convolution from its map's shape (names the backward pass's range)."""
+    kernel_size = round(kernel_volume ** (1.0 / 3.0))
+    if identity_offset >= 0:
+        return f"SubMConv3d(k{kernel_size})"
+    return f"SparseConv3d(k{kernel_size})" if num_out < num_in else f"SparseInverseConv3d(k{kernel_size})"
+
+
 def _sparse_conv_setup(ctx, inputs, output):
     feats, weight, in_idx, out_idx, slot_kernel, group_slots, group_rows, num_out, identity_offset, det = inputs
     ctx.layout = (group_slots, group_rows, identity_offset, det)
+    ctx.kind = layer_kind(weight.shape[0], identity_offset, feats.shape[0], num_out)
     ctx.save_for_backward(feats, weight, in_idx, out_idx, slot_kernel)
 
 
@@ -103,9 +112,10 @@ def _sparse_conv_backward(ctx, grad_out):
     feats, weight, in_idx, out_idx, slot_kernel = ctx.saved_tensors
     group_slots, group_rows, identity_offset, det = ctx.layout
     mask = [ctx.needs_input_grad[0], ctx.needs_input_grad[1]]
-    grad_feats, grad_weight = torch.ops.m3net._sparse_conv_backward.default(
-        grad_out, feats, weight, in_idx, out_idx, slot_kernel, group_slots, group_rows, identity_offset, det, mask
-    )
+    with torch.profiler.record_function(f"m3net::layer/{ctx.kind}"):
+        grad_feats, grad_weight = torch.ops.m3net._sparse_conv_backward.default(
+            grad_out, feats, weight, in_idx, out_idx, slot_kernel, group_slots, group_rows, identity_offset, det, mask
+        )
     return (
         grad_feats if mask[0] else None,
         grad_weight if mask[1] else None,

@@ -1,0 +1,27 @@
+# The default of `m3net-train` (no arguments): M3Net data-space alignment on the SYNTHETIC
+# three-sensor benchmark, sized to finish in well under 30 minutes on a 2-core CPU including the
+# data generation. Same method as m3net-data; smaller scans (30 m), coarser voxels (kept in the
+# paper's 1:2:1 SemanticKITTI:nuScenes:Waymo ratio), a narrow one-block-per-stage MinkUNet and a
+# short schedule. The GPU presets (m3net-data, naive-joint, single-*) keep the paper's sizes.
+_base_: m3net-data
+experiment:
+  name: quickstart
+data:
+  synthetic:
+    num_train: 40
+    num_val: 8
+  voxel_size: {semantickitti: 0.3, nuscenes: 0.6, waymo: 0.3}
+  point_range:
+    semantickitti: [-30.0, -30.0, -4.0, 30.0, 30.0, 2.0]
+    nuscenes: [-30.0, -30.0, -5.0, 30.0, 30.0, 3.0]
+    waymo: [-30.0, -30.0, -4.0, 30.0, 30.0, 4.0]
+model:
+  backbone:
+    channels: [16, 16, 32, 64, 64, 32, 32, 32]
+    layers: [1, 1, 1, 1, 1, 1, 1, 1]
+train:
+  epochs: 8
+  batch_size: 4
+  iters_per_epoch: 60
+  eval_interval: 0
+  log_interval: 20

@@ -1,0 +1,110 @@
+"""Multi-process data parallel training on CPU: 2 gloo processes (torch.multiprocessing and torchrun)."""
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+import torch.multiprocessing as mp
+
+from m3net.config import load_config
+from m3net.engine.data_setup import ensure_synthetic_data
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def ddp_overrides(tmp_path_factory) -> list[str]:
+    root = tmp_path_factory.mktemp("synthetic-ddp")
+    overrides = [
+        f"data.synthetic.root={root}",
+        "data.synthetic.num_train=2",
+        "data.synthetic.num_val=1",
+        "data.num_workers=0",
+        "data.voxel_size={semantickitti: 0.6, nuscenes: 1.2, waymo: 0.6}",
+        "data.point_range.semantickitti=[-12, -12, -4, 12, 12, 2]",
+        "data.point_range.nuscenes=[-12, -12, -5, 12, 12, 3]",
+        "data.point_range.waymo=[-12, -12, -4, 12, 12, 4]",
+        "data.max_points=3000",
+        "data.eval_max_scans=1",
+        "model.backbone.channels=[8, 8, 8, 8, 8, 8, 8, 8]",
+        "model.backbone.layers=[1, 1, 1, 1, 1, 1, 1, 1]",
+        "model.norm.type=decoupled",
+        "model.norm.sync=true",
+        "train.batch_size=2",
+        "train.epochs=1",
+        "train.iters_per_epoch=2",
+        "train.eval_interval=0",
+        "experiment.progress_bar=false",
+        "experiment.tensorboard=false",
+    ]
+    cfg = load_config("quickstart", overrides)
+    ensure_synthetic_data(cfg.data, cfg.data.datasets, log=lambda m: None)
+    return overrides
+
+
+def _worker(rank: int, world_size: int, port: int, overrides: list[str], out_dir: str) -> None:
+    """One DDP rank: train, then dump its weights and which files it wrote."""
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank),
+                      WORLD_SIZE=str(world_size), LOCAL_RANK=str(rank))
+    torch.set_num_threads(1)
+    import m3net.engine.trainer as trainer_module
+    from m3net.engine import Trainer
+    from m3net.engine.distributed import cleanup_distributed
+
+    writes: list[str] = []
+    save_checkpoint, save_config = trainer_module.save_checkpoint, trainer_module.save_config
+
+    def recording_checkpoint(state, path):
+        writes.append(str(path))
+        return save_checkpoint(state, path)
+
+    def recording_config(cfg, path):
+        writes.append(str(path))
+        return save_config(cfg, path)
+
+    trainer_module.save_checkpoint, trainer_module.save_config = recording_checkpoint, recording_config
+    trainer = Trainer(load_config("quickstart", overrides))
+    trainer.train()
+    torch.save(
+        {"model": trainer.model.state_dict(), "writes": writes, "run_dir": str(trainer.run_dir),
+         "world_size": trainer.dist.world_size, "backend": trainer.dist.backend},
+        Path(out_dir) / f"rank{rank}.pt",
+    )
+    cleanup_distributed()
+
+
+def test_two_gloo_processes_stay_in_sync(ddp_overrides, tmp_path):
+    overrides = ddp_overrides + [f"experiment.output_dir={tmp_path / 'runs'}"]
+    mp.spawn(_worker, args=(2, _free_port(), overrides, str(tmp_path)), nprocs=2, join=True)
+    ranks = [torch.load(tmp_path / f"rank{r}.pt", weights_only=False) for r in range(2)]
+    assert all(r["world_size"] == 2 and r["backend"] == "gloo" for r in ranks)
+    assert ranks[0]["run_dir"] == ranks[1]["run_dir"]  # rank 0 picked it and broadcast it
+    for key, value in ranks[0]["model"].items():
+        # weights via DDP gradient averaging, decoupled-BN running statistics via synchronised sums
+        assert torch.equal(value, ranks[1]["model"][key]), key
+    assert ranks[1]["writes"] == [] and ranks[0]["writes"]  # only rank 0 writes config / checkpoints
+    assert any(path.endswith("last.pt") for path in ranks[0]["writes"])
+    assert len(list((tmp_path / "runs").iterdir())) == 1
+
+
+def test_torchrun_cli(ddp_overrides, tmp_path):
+    out = tmp_path / "runs"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", f"--master_port={_free_port()}",
+           "-m", "m3net.cli.train", "--config", "quickstart", *ddp_overrides, f"experiment.output_dir={out}"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    result = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
+    assert result.returncode == 0, result.stderr[-3000:]
+    runs = list(out.iterdir())
+    assert len(runs) == 1
+    assert (runs[0] / "metrics.json").is_file() and (runs[0] / "checkpoints" / "last.pt").is_file()
+    assert "world size 2" in (runs[0] / "train.log").read_text()
+    assert result.stdout.count("run folder:") == 1  # rank 0 only

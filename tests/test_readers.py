@@ -1,0 +1,319 @@
+"""Readers on the real fixtures (../shared/realdata) and on malformed files."""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import m3net  # noqa: F401
+from m3net.data.datasets import DATASET_INFO, DATASETS, build_dataset
+from m3net.data.datasets.common import read_points_bin
+from m3net.data.datasets.waymo import camera_calibrations_from_tfrecord, waymo_lidar2img
+from m3net.data.labels import load_labelmaps
+from m3net.data.scan import DataFormatError
+from m3net.data.synthetic.writers import matrix_to_quaternion
+from m3net.ops.projection import project_points
+
+SHARED = Path(__file__).resolve().parents[2] / "shared"
+REALDATA = SHARED / "realdata"
+MMDET = REALDATA / "mmdetection3d"
+needs_realdata = pytest.mark.skipif(not REALDATA.is_dir(), reason="../shared/realdata not present")
+
+
+def _link(src: Path, dst: Path) -> None:
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    os.symlink(src.resolve(), dst)
+
+
+def test_registry_and_info():
+    assert {"semantickitti", "nuscenes", "waymo", "semanticposs", "rellis3d", "semanticstf", "synlidar", "daps3d"} <= set(DATASETS)
+    assert DATASET_INFO["semantickitti"].voxel_size == 0.05 and DATASET_INFO["nuscenes"].voxel_size == 0.1
+    with pytest.raises(KeyError, match="unknown dataset"):
+        build_dataset("kitti360", ".", "train")
+
+
+@needs_realdata
+def test_semantickitti_tiny_matches_mmdet3d_assertions():
+    ds = build_dataset("semantickitti", MMDET / "tests/data/semantickitti", "train")
+    assert len(ds) == 1
+    scan = ds[0]
+    assert scan.points.shape == (50, 3) and scan.features.shape == (50, 1) and scan.points.dtype == np.float32
+    # mmdet3d's test asserts this mask (its ignore id is 19; ours is -1, same 0-based ids otherwise).
+    mmdet = "12 12 12 14 14 12 19 12 14 12 12 14 15 19 14 12 12 12 12 19 12 12 12 12 12 14 12 15 12 14 14 17 12 14 14 14 15 14 12 12 14 12 17 14 12 14 12 14 14 12"
+    expected = np.array([int(x) for x in mmdet.split()])
+    expected[expected == 19] = -1
+    assert scan.semantic.tolist() == expected.tolist()
+    assert (scan.instance == 0).all()
+    assert scan.dataset == "semantickitti" and scan.frame_id == "00/000000" and scan.source.endswith("000000.bin")
+    assert build_dataset("semantickitti", MMDET / "tests/data/semantickitti", "val").__len__() == 0
+
+
+@needs_realdata
+def test_semantickitti_full_scan_moving_classes_and_instances(tmp_path):
+    seq = tmp_path / "sequences" / "00"
+    _link(REALDATA / "spvnas/assets/000000.bin", seq / "velodyne/000000.bin")
+    _link(REALDATA / "spvnas/assets/000000.label", seq / "labels/000000.label")
+    scan = build_dataset("semantickitti", tmp_path, "train")[0]
+    assert scan.points.shape == (123_389, 3)
+    assert 0.0 <= scan.features.min() and scan.features.max() <= 1.0
+    kitti = load_labelmaps(["semantickitti"])["semantickitti"]
+    counts = np.bincount(scan.semantic[scan.semantic >= 0], minlength=19)
+    names = kitti.class_names
+    # MANIFEST raw histogram: car 544 + moving-car 990; person 23 + moving-person 138.
+    assert counts[names.index("car")] == 544 + 990
+    assert counts[names.index("person")] == 23 + 138
+    assert counts[names.index("road")] == 20975
+    assert (scan.semantic == -1).sum() == 4458 + 5 + 809 + 1652  # unlabeled, outlier, other-structure, other-object
+    # 14 (semantic, instance) pairs with instance > 0, all things; ids unique per frame.
+    assert scan.instance.max() == 14 and (scan.instance > 0).sum() == 1712
+    assert len(np.unique(scan.instance[scan.instance > 0])) == 14
+
+
+@needs_realdata
+def test_kitti_object_reader_projection():
+    ds = build_dataset("kitti_object", REALDATA / "kitti_object_vis/data/object", "training", load_images=True)
+    assert len(ds) == 3
+    scan = ds[0]
+    cam = scan.cameras[0]
+    assert cam.image.shape == (370, 1224, 3) and cam.image_hw == (370, 1224)
+    pairs = project_points(torch.from_numpy(scan.points), torch.from_numpy(scan.lidar2img_stack()), scan.image_hw_stack().tolist())
+    assert pairs.point_index.numel() == 20_285
+    assert ds[1].cameras[0].image_hw == (375, 1242)
+
+
+def _write_nuscenes_demo(root: Path, cam_height: int = 900) -> dict:
+    """Tables for the real demo sample; the camera's ego pose is solved from the pkl's lidar2cam."""
+    calib = json.loads((REALDATA / "derived" / "calibration.json").read_text())["mmdetection3d/demo/data/nuscenes"]
+    cam = calib["cameras"]["CAM_FRONT"]
+    lidar2ego, ego2global = np.asarray(calib["lidar2ego"]), np.asarray(calib["ego2global"])
+    cam2ego, lidar2cam = np.asarray(cam["cam2ego"]), np.asarray(cam["lidar2cam"])
+    cam_ego2global = ego2global @ lidar2ego @ np.linalg.inv(lidar2cam) @ np.linalg.inv(cam2ego)
+    u, _, vt = np.linalg.svd(cam_ego2global[:3, :3])  # re-orthonormalise the float32 round trip
+    cam_ego2global[:3, :3] = u @ vt
+
+    def rigid(token, m, **extra):
+        return {"token": token, "rotation": matrix_to_quaternion(m[:3, :3]), "translation": m[:3, 3].tolist(), **extra}
+
+    lidar_file = "samples/LIDAR_TOP/" + calib["lidar_path"]
+    cam_file = "samples/CAM_FRONT/" + cam["img_path"]
+    _link(MMDET / "demo/data/nuscenes" / calib["lidar_path"], root / lidar_file)
+    _link(MMDET / "demo/data/nuscenes" / cam["img_path"], root / cam_file)
+    tables = {
+        "scene": [{"token": "sc", "name": "scene-0061", "log_token": "lg"}],
+        "sample": [{"token": "s0", "timestamp": 0, "scene_token": "sc"}],
+        "sensor": [{"token": "sl", "channel": "LIDAR_TOP", "modality": "lidar"},
+                   {"token": "sf", "channel": "CAM_FRONT", "modality": "camera"}],
+        "calibrated_sensor": [rigid("cl", lidar2ego, sensor_token="sl", camera_intrinsic=[]),
+                              rigid("cf", cam2ego, sensor_token="sf", camera_intrinsic=cam["cam2img"])],
+        "ego_pose": [rigid("el", ego2global), rigid("ef", cam_ego2global)],
+        "sample_data": [
+            {"token": "lidar0", "sample_token": "s0", "ego_pose_token": "el", "calibrated_sensor_token": "cl",
+             "timestamp": 1, "is_key_frame": True, "filename": lidar_file, "height": 0, "width": 0},
+            {"token": "cam0", "sample_token": "s0", "ego_pose_token": "ef", "calibrated_sensor_token": "cf",
+             "timestamp": 0, "is_key_frame": True, "filename": cam_file, "height": cam_height, "width": 1600},
+        ],
+    }
+    (root / "v1.0-mini").mkdir(parents=True)
+    for name, rows in tables.items():
+        (root / "v1.0-mini" / f"{name}.json").write_text(json.dumps(rows))
+    return tables
+
+
+@needs_realdata
+def test_nuscenes_reader_full_chain_on_demo_sample(tmp_path):
+    _write_nuscenes_demo(tmp_path)
+    ds = build_dataset("nuscenes", tmp_path, "train", load_images=True)  # v1.0-mini only: mini_train
+    assert len(ds) == 1
+    scan = ds[0]
+    assert scan.points.shape == (34_688, 3) and scan.semantic is None
+    assert scan.cameras[0].name == "CAM_FRONT" and scan.cameras[0].image.shape == (900, 1600, 3)
+    pairs = project_points(torch.from_numpy(scan.points), torch.from_numpy(scan.lidar2img_stack()), scan.image_hw_stack())
+    assert pairs.point_index.numel() == 3_067  # MANIFEST column A: needs the ego-motion chain
+
+
+@needs_realdata
+def test_nuscenes_lidarseg_and_panoptic(tmp_path):
+    _write_nuscenes_demo(tmp_path)
+    n = 34_688
+    rng = np.random.default_rng(0)
+    raw = rng.integers(0, 32, n).astype(np.uint8)
+    inst = rng.integers(1, 50, n)  # the reader keeps instance ids of thing classes only
+    (tmp_path / "lidarseg/v1.0-mini").mkdir(parents=True)
+    raw.tofile(tmp_path / "lidarseg/v1.0-mini/lidar0_lidarseg.bin")
+    table = tmp_path / "v1.0-mini"
+    (table / "lidarseg.json").write_text(json.dumps([{"token": "l", "sample_data_token": "lidar0",
+                                                      "filename": "lidarseg/v1.0-mini/lidar0_lidarseg.bin"}]))
+    # category.json with a different order than the shipped table: mapping must follow the names.
+    names = load_labelmaps(["nuscenes"])["nuscenes"].raw_classes
+    order = list(range(32))[::-1]
+    (table / "category.json").write_text(json.dumps([{"token": str(i), "name": names[j], "index": i}
+                                                     for i, j in enumerate(order)]))
+    nus = load_labelmaps(["nuscenes"])["nuscenes"]
+    scan = build_dataset("nuscenes", tmp_path, "mini_train")[0]
+    assert scan.semantic.tolist() == nus.lut[np.array(order)[raw]].tolist()
+    (tmp_path / "panoptic/v1.0-mini").mkdir(parents=True)
+    np.savez(tmp_path / "panoptic/v1.0-mini/lidar0_panoptic.npz", data=(raw.astype(np.uint16) * 1000 + inst).astype(np.uint16))
+    (table / "panoptic.json").write_text(json.dumps([{"token": "p", "sample_data_token": "lidar0",
+                                                      "filename": "panoptic/v1.0-mini/lidar0_panoptic.npz"}]))
+    scan = build_dataset("nuscenes", tmp_path, "mini_train")[0]
+    assert scan.semantic.tolist() == nus.lut[np.array(order)[raw]].tolist()
+    things = nus.thing_mask[np.clip(scan.semantic, 0, None)] & (scan.semantic >= 0)
+    assert (scan.instance[~things] == 0).all() and (scan.instance[things] > 0).all()
+
+
+@needs_realdata
+def test_waymo_camera_calibration_from_tfrecord():
+    cams = camera_calibrations_from_tfrecord(MMDET / "tests/data/waymo/waymo_format/validation/val.tfrecord")
+    assert [c["name"] for c in cams] == ["FRONT", "FRONT_LEFT", "FRONT_RIGHT", "SIDE_LEFT", "SIDE_RIGHT"]
+    assert abs(cams[0]["intrinsic"][0] - 2070.548) < 1e-3 and (cams[0]["width"], cams[0]["height"]) == (1920, 1280)
+    assert [(c["width"], c["height"]) for c in cams[3:]] == [(1920, 886)] * 2
+    # Our vehicle->camera rotation agrees with mmdet3d's CAM_FRONT lidar2cam of another Waymo vehicle.
+    calib = json.loads((REALDATA / "derived" / "calibration.json").read_text())
+    mmdet = np.asarray(calib["mmdetection3d/tests/data/waymo/kitti_format"]["0000000.bin"]["CAM_FRONT"]["lidar2cam"])
+    intr = np.diag([cams[0]["intrinsic"][0], cams[0]["intrinsic"][1], 1.0, 1.0])
+    intr[0, 2], intr[1, 2] = cams[0]["intrinsic"][2], cams[0]["intrinsic"][3]
+    ours = np.linalg.inv(intr) @ waymo_lidar2img(cams[0]["intrinsic"], cams[0]["extrinsic"])
+    assert np.abs(ours[:3, :3] - mmdet[:3, :3]).max() < 0.05
+
+
+@needs_realdata
+def test_waymo_kitti_format_bin_columns():
+    points = read_points_bin(MMDET / "tests/data/waymo/kitti_format/training/velodyne/0000000.bin", 6)
+    assert points.shape == (800, 6)
+
+
+# -- malformed files ------------------------------------------------------------------------------
+
+def _kitti_frame(root: Path, n=100, labels=None, calib=True, image_hw=None):
+    seq = root / "sequences" / "00"
+    (seq / "velodyne").mkdir(parents=True, exist_ok=True)
+    (seq / "labels").mkdir(parents=True, exist_ok=True)
+    pts = np.random.default_rng(0).normal(size=(n, 4)).astype(np.float32)
+    pts[:, 3] = np.abs(pts[:, 3]) % 1
+    pts.tofile(seq / "velodyne" / "000000.bin")
+    (np.full(n, 40, np.uint32) if labels is None else labels).tofile(seq / "labels" / "000000.label")
+    if image_hw is not None:
+        from PIL import Image
+
+        (seq / "image_2").mkdir(exist_ok=True)
+        Image.fromarray(np.zeros((*image_hw, 3), np.uint8)).save(seq / "image_2" / "000000.png")
+        if calib:
+            row = " ".join(["1"] * 12)
+            (seq / "calib.txt").write_text(f"P2: {row}\nTr: {row}\n")
+    return seq
+
+
+def _read(root):
+    return build_dataset("semantickitti", root, "train")[0]
+
+
+def test_bad_truncated_bin(tmp_path):
+    seq = _kitti_frame(tmp_path)
+    path = seq / "velodyne" / "000000.bin"
+    path.write_bytes(path.read_bytes()[:-6])
+    with pytest.raises(DataFormatError, match=r"000000\.bin.*truncated"):
+        _read(tmp_path)
+
+
+def test_bad_label_count(tmp_path):
+    _kitti_frame(tmp_path, labels=np.full(99, 40, np.uint32))
+    with pytest.raises(DataFormatError, match=r"000000\.label: 99 labels but the point cloud has 100"):
+        _read(tmp_path)
+
+
+def test_unknown_and_garbage_label_ids(tmp_path):
+    labels = np.full(100, 40, np.uint32)
+    labels[:3] = [21, 100, 259]  # Robo3D fog id, unlisted id, moving-other-vehicle
+    _kitti_frame(tmp_path, labels=labels)
+    assert _read(tmp_path).semantic[:4].tolist() == [-1, -1, 4, 8]
+    labels[5] = 0xFFFF  # lower 16 bits far outside any SemanticKITTI id
+    _kitti_frame(tmp_path, labels=labels)
+    with pytest.raises(DataFormatError, match=r"000000\.label.*raw-id range"):
+        _read(tmp_path)
+
+
+def test_nan_points(tmp_path):
+    seq = _kitti_frame(tmp_path)
+    pts = np.fromfile(seq / "velodyne" / "000000.bin", np.float32).reshape(-1, 4)
+    pts[7, 1] = np.nan
+    pts.tofile(seq / "velodyne" / "000000.bin")
+    with pytest.raises(DataFormatError, match=r"000000\.bin: 1 points have NaN"):
+        _read(tmp_path)
+
+
+def test_missing_calibration(tmp_path):
+    _kitti_frame(tmp_path, image_hw=(20, 30), calib=False)
+    with pytest.raises(DataFormatError, match=r"calib\.txt: missing calibration"):
+        _read(tmp_path)
+    _kitti_frame(tmp_path, image_hw=(20, 30))
+    (tmp_path / "sequences/00/calib.txt").write_text("P2: 1 2 3\n")
+    with pytest.raises(DataFormatError, match="'P2' has 3 numbers"):
+        _read(tmp_path)
+
+
+@needs_realdata
+def test_image_size_mismatch(tmp_path):
+    _write_nuscenes_demo(tmp_path, cam_height=901)
+    with pytest.raises(DataFormatError, match=r"CAM_FRONT.*900x1600 .* 901x1600"):
+        build_dataset("nuscenes", tmp_path, "mini_train")[0]
+
+
+def _waymo_frame(root: Path, n=50):
+    frame = root / "training" / "segment-x" / "123"
+    frame.mkdir(parents=True)
+    np.save(frame / "coord.npy", np.random.default_rng(0).normal(size=(n, 3)).astype(np.float32))
+    np.save(frame / "strength.npy", np.full((n, 1), 0.5, np.float32))
+    np.save(frame / "segment.npy", np.arange(n, dtype=np.int32) % 23 - 1)
+    np.save(frame / "pose.npy", np.eye(4, dtype=np.float32))
+    return frame
+
+
+def test_waymo_reader_and_untrusted_pickles(tmp_path):
+    frame = _waymo_frame(tmp_path)
+    scan = build_dataset("waymo", tmp_path, "train")[0]
+    assert scan.semantic.tolist() == (np.arange(50) % 23 - 1).tolist()  # segment.npy is already raw-1
+    np.save(frame / "segment.npy", np.array([object()] * 50, dtype=object), allow_pickle=True)
+    with pytest.raises(DataFormatError, match=r"segment\.npy: cannot load without unpickling"):
+        build_dataset("waymo", tmp_path, "train")[0]
+    np.save(frame / "segment.npy", np.full(50, 30, np.int32))
+    with pytest.raises(DataFormatError, match="raw-id range"):
+        build_dataset("waymo", tmp_path, "train")[0]
+
+
+def test_transfer_datasets_read(tmp_path):
+    rng = np.random.default_rng(0)
+    n = 64
+    pts = rng.normal(size=(n, 5)).astype(np.float32)
+    pts[:, 3] = 200.0
+    stf = tmp_path / "stf" / "val"
+    (stf / "velodyne").mkdir(parents=True)
+    (stf / "labels").mkdir(parents=True)
+    pts.tofile(stf / "velodyne" / "a.bin")
+    np.arange(n, dtype=np.int32).__mod__(21).astype(np.int32).tofile(stf / "labels" / "a.label")
+    scan = build_dataset("semanticstf", tmp_path / "stf", "val")[0]
+    assert scan.semantic.max() == 18 and (scan.semantic[np.arange(n) % 21 == 20] == -1).all()
+    assert np.allclose(scan.features, 200.0 / 255.0)
+
+    for name, seq_dir, split in (("semanticposs", "sequences/02", "val"), ("synlidar", "sequences/05", "train"),
+                                 ("daps3d", "s1", "all")):
+        root = tmp_path / name
+        velodyne = "clouds" if name == "daps3d" else "velodyne"
+        (root / seq_dir / velodyne).mkdir(parents=True)
+        (root / seq_dir / "labels").mkdir(parents=True)
+        pts[:, :4].copy().tofile(root / seq_dir / velodyne / "000000.bin")
+        raw = sorted(load_labelmaps([name])[name].learning_map)
+        np.resize(np.array(raw, np.uint32), n).tofile(root / seq_dir / "labels" / "000000.label")
+        scan = build_dataset(name, root, split)[0]
+        assert scan.dataset == name and scan.semantic.shape == (n,) and scan.cameras == []
+
+    rellis = tmp_path / "rellis"
+    (rellis / "00000/os1_cloud_node_kitti_bin").mkdir(parents=True)
+    (rellis / "00000/os1_cloud_node_semantickitti_label_id").mkdir(parents=True)
+    pts[:, :4].copy().tofile(rellis / "00000/os1_cloud_node_kitti_bin/000000.bin")
+    np.full(n, 3, np.uint32).tofile(rellis / "00000/os1_cloud_node_semantickitti_label_id/000000.label")
+    (rellis / "pt_train.lst").write_text("00000/os1_cloud_node_kitti_bin/000000.bin 00000/os1_cloud_node_semantickitti_label_id/000000.label\n")
+    assert (build_dataset("rellis3d", rellis, "train")[0].semantic == 0).all()  # grass

@@ -38,11 +38,14 @@ TORCH_LIBRARY(m3net, m) {
   // out[o] = sum over pair rows q with out_idx[q] == o of feats[in_idx[q]] @ weight[k(q)], plus
   // feats[o] @ weight[identity_offset] when identity_offset >= 0. Pair rows are slots (slot s uses
   // weight[slot_kernel[s]]) in groups of group_slots[g] slots x group_rows[g] rows; -1 pads.
-  m.def("sparse_conv(Tensor feats, Tensor weight, Tensor in_idx, Tensor out_idx, Tensor slot_kernel, "
-        "int[] group_slots, int[] group_rows, SymInt num_out, int identity_offset, bool deterministic) -> Tensor");
+  // (in|out)_ptr/_pos: the pair rows of each input/output row (CSR) for the atomic-free reductions.
+  m.def("sparse_conv(Tensor feats, Tensor weight, Tensor in_idx, Tensor out_idx, Tensor in_ptr, Tensor in_pos, "
+        "Tensor out_ptr, Tensor out_pos, Tensor slot_kernel, int[] group_slots, int[] group_rows, SymInt num_out, "
+        "int identity_offset, bool deterministic) -> Tensor");
   m.def("_sparse_conv_backward(Tensor grad_out, Tensor feats, Tensor weight, Tensor in_idx, Tensor out_idx, "
-        "Tensor slot_kernel, int[] group_slots, int[] group_rows, int identity_offset, bool deterministic, "
-        "bool[2] output_mask) -> (Tensor grad_feats, Tensor grad_weight)");
+        "Tensor in_ptr, Tensor in_pos, Tensor out_ptr, Tensor out_pos, Tensor slot_kernel, int[] group_slots, "
+        "int[] group_rows, int identity_offset, bool deterministic, bool[2] output_mask) -> "
+        "(Tensor grad_feats, Tensor grad_weight)");
 
   // ---- point-to-pixel projection ---------------------------------------------------------
   // (schemas added by the projection family)

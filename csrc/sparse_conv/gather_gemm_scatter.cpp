@@ -1,4 +1,4 @@
-// Sparse convolution as gather -> grouped GEMM -> scatter-add (see sparse_conv.h for the layout).
+// Sparse convolution as gather -> grouped GEMM -> reduce (see sparse_conv.h for the layout).
 // The pipeline is written once here against ATen GEMMs and two row kernels; this file also holds
 // the CPU row kernels (at::parallel_for) and the CPU registration.
 #include <ATen/ATen.h>
@@ -29,8 +29,7 @@ SlotLayout make_slot_layout(at::IntArrayRef group_slots, at::IntArrayRef group_r
   return layout;
 }
 
-void check_sparse_conv_inputs(const at::Tensor& feats, const at::Tensor& weight, const at::Tensor& in_idx,
-                              const at::Tensor& out_idx, const at::Tensor& slot_kernel,
+void check_sparse_conv_inputs(const at::Tensor& feats, const at::Tensor& weight, const PairLists& pairs,
                               const SlotLayout& layout, int64_t num_out, int64_t identity_offset,
                               const char* op) {
   const auto dt = feats.scalar_type();
@@ -42,29 +41,37 @@ void check_sparse_conv_inputs(const at::Tensor& feats, const at::Tensor& weight,
                     " but `feats` is ", c10::toString(dt), "; cast them to one dtype");
   TORCH_CHECK_VALUE(weight.size(1) == feats.size(1), op, ": `weight` is [K, Cin, Cout] = ", weight.sizes(),
                     " but `feats` has ", feats.size(1), " channels");
-  check_dtype(in_idx, at::kInt, op, "in_idx");
-  check_dtype(out_idx, at::kInt, op, "out_idx");
-  check_dim(in_idx, 1, op, "in_idx");
-  check_dim(out_idx, 1, op, "out_idx");
-  check_dtype(slot_kernel, at::kLong, op, "slot_kernel");
-  check_dim(slot_kernel, 1, op, "slot_kernel");
-  for (const auto* t : {&weight, &in_idx, &out_idx, &slot_kernel}) {
-    check_same_device(feats, *t, op, "feats", "weight/in_idx/out_idx/slot_kernel");
+  const struct { const at::Tensor* t; at::ScalarType dtype; const char* name; } index_args[] = {
+      {&pairs.in_idx, at::kInt, "in_idx"},   {&pairs.out_idx, at::kInt, "out_idx"},
+      {&pairs.in_ptr, at::kLong, "in_ptr"},  {&pairs.in_pos, at::kInt, "in_pos"},
+      {&pairs.out_ptr, at::kLong, "out_ptr"}, {&pairs.out_pos, at::kInt, "out_pos"},
+      {&pairs.slot_kernel, at::kLong, "slot_kernel"}};
+  check_same_device(feats, weight, op, "feats", "weight");
+  for (const auto& arg : index_args) {
+    check_dtype(*arg.t, arg.dtype, op, arg.name);
+    check_dim(*arg.t, 1, op, arg.name);
+    check_same_device(feats, *arg.t, op, "feats", arg.name);
   }
-  TORCH_CHECK_VALUE(in_idx.size(0) == layout.num_rows && out_idx.size(0) == layout.num_rows, op,
-                    ": the groups describe ", layout.num_rows, " pair rows but in_idx has ", in_idx.size(0),
-                    " and out_idx ", out_idx.size(0));
-  TORCH_CHECK_VALUE(slot_kernel.size(0) == layout.num_slots, op, ": the groups describe ", layout.num_slots,
-                    " slots but slot_kernel has ", slot_kernel.size(0), " entries");
+  TORCH_CHECK_VALUE(pairs.in_idx.size(0) == layout.num_rows && pairs.out_idx.size(0) == layout.num_rows, op,
+                    ": the groups describe ", layout.num_rows, " pair rows but in_idx has ", pairs.in_idx.size(0),
+                    " and out_idx ", pairs.out_idx.size(0));
+  TORCH_CHECK_VALUE(pairs.slot_kernel.size(0) == layout.num_slots, op, ": the groups describe ", layout.num_slots,
+                    " slots but slot_kernel has ", pairs.slot_kernel.size(0), " entries");
   TORCH_CHECK_VALUE(num_out >= 0, op, ": `num_out` must be >= 0, got ", num_out);
+  TORCH_CHECK_VALUE(pairs.in_ptr.size(0) == feats.size(0) + 1 && pairs.out_ptr.size(0) == num_out + 1, op,
+                    ": in_ptr/out_ptr must have num_in + 1 = ", feats.size(0) + 1, " / num_out + 1 = ", num_out + 1,
+                    " entries, got ", pairs.in_ptr.size(0), " / ", pairs.out_ptr.size(0));
+  TORCH_CHECK_VALUE(pairs.in_pos.size(0) == pairs.out_pos.size(0) && pairs.in_pos.size(0) <= layout.num_rows, op,
+                    ": in_pos and out_pos must list the same pairs (got ", pairs.in_pos.size(0), " and ",
+                    pairs.out_pos.size(0), " entries for ", layout.num_rows, " pair rows)");
   TORCH_CHECK_VALUE(identity_offset >= -1 && identity_offset < weight.size(0), op,
                     ": `identity_offset` must be -1 or a weight index in [0, ", weight.size(0), "), got ",
                     identity_offset);
   TORCH_CHECK_VALUE(identity_offset < 0 || num_out == feats.size(0), op,
                     ": an identity offset maps rows to themselves, so num_out (", num_out,
                     ") must equal the number of input rows (", feats.size(0), ")");
-  TORCH_CHECK_VALUE(feats.size(0) < (int64_t(1) << 31) && num_out < (int64_t(1) << 31), op,
-                    ": at most 2^31 - 1 rows per tensor");
+  TORCH_CHECK_VALUE(feats.size(0) < (int64_t(1) << 31) && num_out < (int64_t(1) << 31) &&
+                        layout.num_rows < (int64_t(1) << 31), op, ": at most 2^31 - 1 rows per tensor");
 }
 
 namespace {
@@ -121,95 +128,87 @@ at::Tensor gather(const RowKernels& kernels, const at::Tensor& src, const at::Te
   return kernels.gather(src, idx);
 }
 
-// acc[idx[q]] += src[q]: per slot without atomics (deterministic), or one atomic launch.
-void scatter(const RowKernels& kernels, const at::Tensor& src, const at::Tensor& idx, at::Tensor& acc,
-             const SlotLayout& layout, bool deterministic) {
+// Sum the product rows into their target rows (+ the identity term `base`, may be undefined):
+// the output-stationary CSR reduction, or (deterministic == false, where the backend has one) a
+// float-atomic scatter.
+at::Tensor combine(const RowKernels& kernels, const at::Tensor& products, const at::Tensor& target_idx,
+                   const at::Tensor& ptr, const at::Tensor& pos, const at::Tensor& base, int64_t rows,
+                   int64_t channels, bool deterministic) {
   RECORD_FUNCTION("m3net::scatter", std::vector<c10::IValue>());
-  if (!deterministic && kernels.has_atomic_scatter) {
-    kernels.scatter_add(src, idx, acc, 0, layout.num_rows, /*atomic=*/true);
-    return;
+  if (deterministic || kernels.atomic_scatter_add == nullptr) {
+    return kernels.reduce(products, ptr, pos, base, rows);
   }
-  int64_t row = 0;
-  for (size_t g = 0; g < layout.group_slots.size(); ++g) {
-    for (int64_t s = 0; s < layout.group_slots[g]; ++s) {
-      const int64_t l = layout.group_rows[g];
-      if (l > 0) kernels.scatter_add(src, idx, acc, row, row + l, /*atomic=*/false);
-      row += l;
-    }
-  }
+  const auto acc_dtype = accumulate_dtype(products.scalar_type());
+  auto acc = base.defined() ? base.to(acc_dtype) : at::zeros({rows, channels}, products.options().dtype(acc_dtype));
+  kernels.atomic_scatter_add(products, target_idx, acc);
+  return acc.scalar_type() == products.scalar_type() ? acc : acc.to(products.scalar_type());
 }
 
-// Rows of `input` times weight[k] (or its transpose) into a fresh accumulator of `rows` rows.
-at::Tensor identity_term(const at::Tensor& input, const at::Tensor& weight_k, int64_t rows, int64_t channels,
-                         bool transpose_weight, at::ScalarType acc_dtype) {
-  if (weight_k.defined()) {
-    RECORD_FUNCTION("m3net::gemm", std::vector<c10::IValue>());
-    auto prod = at::mm(input, transpose_weight ? weight_k.t() : weight_k);
-    return prod.scalar_type() == acc_dtype ? prod : prod.to(acc_dtype);
-  }
-  return at::zeros({rows, channels}, input.options().dtype(acc_dtype));
+// input @ weight_k (or its transpose): the identity offset's contribution.
+at::Tensor identity_term(const at::Tensor& input, const at::Tensor& weight, int64_t identity_offset,
+                         bool transpose_weight) {
+  if (identity_offset < 0) return at::Tensor();
+  RECORD_FUNCTION("m3net::gemm", std::vector<c10::IValue>());
+  const auto w = weight.select(0, identity_offset);
+  return at::mm(input, transpose_weight ? w.t() : w);
 }
 
 }  // namespace
 
-at::Tensor sparse_conv_forward(const at::Tensor& feats_in, const at::Tensor& weight_in, const at::Tensor& in_idx,
-                               const at::Tensor& out_idx, const at::Tensor& slot_kernel,
+at::Tensor sparse_conv_forward(const at::Tensor& feats_in, const at::Tensor& weight_in, const PairLists& pairs,
                                at::IntArrayRef group_slots, at::IntArrayRef group_rows, int64_t num_out,
                                int64_t identity_offset, bool deterministic, const RowKernels& kernels) {
   constexpr const char* op = "m3net.sparse_conv";
   const SlotLayout layout = make_slot_layout(group_slots, group_rows, op);
-  check_sparse_conv_inputs(feats_in, weight_in, in_idx, out_idx, slot_kernel, layout, num_out, identity_offset, op);
+  check_sparse_conv_inputs(feats_in, weight_in, pairs, layout, num_out, identity_offset, op);
   const auto feats = feats_in.contiguous();
   const auto weight = weight_in.contiguous();
-  const auto acc_dtype = accumulate_dtype(feats.scalar_type());
   const int64_t out_channels = weight.size(2);
-  auto acc = identity_term(feats, identity_offset >= 0 ? weight.select(0, identity_offset) : at::Tensor(),
-                           num_out, out_channels, /*transpose_weight=*/false, acc_dtype);
-  if (layout.num_rows > 0 && out_channels > 0) {
-    const auto rows = gather(kernels, feats, in_idx);
-    const auto slot_weight = weight.index_select(0, slot_kernel);
-    const auto products = grouped_bmm(rows, slot_weight, layout, GemmKind::kRowsTimesWeight);
-    scatter(kernels, products, out_idx, acc, layout, deterministic);
+  const auto base = identity_term(feats, weight, identity_offset, /*transpose_weight=*/false);
+  if (layout.num_rows == 0 || out_channels == 0) {
+    return base.defined() ? base : at::zeros({num_out, out_channels}, feats.options());
   }
-  return acc.scalar_type() == feats.scalar_type() ? acc : acc.to(feats.scalar_type());
+  const auto rows = gather(kernels, feats, pairs.in_idx);
+  const auto slot_weight = weight.index_select(0, pairs.slot_kernel);
+  const auto products = grouped_bmm(rows, slot_weight, layout, GemmKind::kRowsTimesWeight);
+  return combine(kernels, products, pairs.out_idx, pairs.out_ptr, pairs.out_pos, base, num_out, out_channels,
+                 deterministic);
 }
 
 std::tuple<at::Tensor, at::Tensor> sparse_conv_backward(
-    const at::Tensor& grad_out_in, const at::Tensor& feats_in, const at::Tensor& weight_in, const at::Tensor& in_idx,
-    const at::Tensor& out_idx, const at::Tensor& slot_kernel, at::IntArrayRef group_slots,
-    at::IntArrayRef group_rows, int64_t identity_offset, bool deterministic, std::array<bool, 2> output_mask,
-    const RowKernels& kernels) {
+    const at::Tensor& grad_out_in, const at::Tensor& feats_in, const at::Tensor& weight_in, const PairLists& pairs,
+    at::IntArrayRef group_slots, at::IntArrayRef group_rows, int64_t identity_offset, bool deterministic,
+    std::array<bool, 2> output_mask, const RowKernels& kernels) {
   constexpr const char* op = "m3net._sparse_conv_backward";
   const SlotLayout layout = make_slot_layout(group_slots, group_rows, op);
-  check_sparse_conv_inputs(feats_in, weight_in, in_idx, out_idx, slot_kernel, layout, grad_out_in.size(0),
-                           identity_offset, op);
+  check_sparse_conv_inputs(feats_in, weight_in, pairs, layout, grad_out_in.size(0), identity_offset, op);
   TORCH_CHECK_VALUE(grad_out_in.dim() == 2 && grad_out_in.size(1) == weight_in.size(2), op,
                     ": `grad_out` must be [num_out, Cout=", weight_in.size(2), "], got ", grad_out_in.sizes());
   const auto feats = feats_in.contiguous();
   const auto weight = weight_in.contiguous();
   const auto grad_out = grad_out_in.to(feats.scalar_type()).contiguous();
-  const auto acc_dtype = accumulate_dtype(feats.scalar_type());
   const int64_t num_in = feats.size(0), in_channels = feats.size(1);
   const bool has_pairs = layout.num_rows > 0 && in_channels > 0 && weight.size(2) > 0;
-  const auto gathered_grad = has_pairs ? gather(kernels, grad_out, out_idx) : at::Tensor();
+  const auto gathered_grad = has_pairs ? gather(kernels, grad_out, pairs.out_idx) : at::Tensor();
 
   // Outputs not asked for come back as empty [0] tensors (a schema `Tensor` is never None).
   at::Tensor grad_feats = at::empty({0}, feats.options()), grad_weight = at::empty({0}, weight.options());
   if (output_mask[0]) {
-    auto acc = identity_term(grad_out, identity_offset >= 0 ? weight.select(0, identity_offset) : at::Tensor(),
-                             num_in, in_channels, /*transpose_weight=*/true, acc_dtype);
+    const auto base = identity_term(grad_out, weight, identity_offset, /*transpose_weight=*/true);
     if (has_pairs) {
-      const auto slot_weight = weight.index_select(0, slot_kernel);
+      const auto slot_weight = weight.index_select(0, pairs.slot_kernel);
       const auto products = grouped_bmm(gathered_grad, slot_weight, layout, GemmKind::kRowsTimesWeightTransposed);
-      scatter(kernels, products, in_idx, acc, layout, deterministic);
+      grad_feats = combine(kernels, products, pairs.in_idx, pairs.in_ptr, pairs.in_pos, base, num_in, in_channels,
+                           deterministic);
+    } else {
+      grad_feats = base.defined() ? base : at::zeros({num_in, in_channels}, feats.options());
     }
-    grad_feats = acc.scalar_type() == feats.scalar_type() ? acc : acc.to(feats.scalar_type());
   }
   if (output_mask[1]) {
     grad_weight = at::zeros_like(weight);
     if (has_pairs) {
-      const auto rows = gather(kernels, feats, in_idx);
-      grad_weight.index_copy_(0, slot_kernel, grouped_weight_grad(rows, gathered_grad, layout));
+      const auto rows = gather(kernels, feats, pairs.in_idx);
+      grad_weight.index_copy_(0, pairs.slot_kernel, grouped_weight_grad(rows, gathered_grad, layout));
     }
     if (identity_offset >= 0) {
       RECORD_FUNCTION("m3net::gemm", std::vector<c10::IValue>());
@@ -250,44 +249,65 @@ at::Tensor gather_cpu(const at::Tensor& src, const at::Tensor& idx_in) {
   return dst;
 }
 
-void scatter_add_cpu(const at::Tensor& src, const at::Tensor& idx_in, at::Tensor& acc, int64_t begin, int64_t end,
-                     bool /*atomic: never requested, has_atomic_scatter is false*/) {
-  const auto idx = idx_in.contiguous();
-  const int32_t* ip = idx.data_ptr<int32_t>();
-  const int64_t channels = src.size(1), bound = acc.size(0);
-  check_rows_in_range(ip, begin, end, bound, "in_idx/out_idx");
-  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, src.scalar_type(), "sparse_conv_scatter_cpu", [&] {
+at::Tensor reduce_cpu(const at::Tensor& src_in, const at::Tensor& ptr_in, const at::Tensor& pos_in,
+                      const at::Tensor& base_in, int64_t rows) {
+  const auto src = src_in.contiguous();
+  const auto ptr = ptr_in.contiguous();
+  const auto pos = pos_in.contiguous();
+  const auto base = base_in.defined() ? base_in.contiguous() : at::Tensor();
+  const int64_t channels = src.size(1), num_src = src.size(0), num_pos = pos.size(0);
+  const int64_t* pp = ptr.data_ptr<int64_t>();
+  const int32_t* qp = pos.data_ptr<int32_t>();
+  TORCH_CHECK_VALUE(pp[0] == 0 && pp[rows] <= num_pos, "m3net.sparse_conv: CSR pointers must start at 0 and end ",
+                    "within the ", num_pos, " listed pairs");
+  check_rows_in_range(qp, 0, num_pos, num_src, "in_pos/out_pos");
+  auto out = at::empty({rows, channels}, src.options());
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, src.scalar_type(), "sparse_conv_reduce_cpu", [&] {
     using acc_t = at::opmath_type<scalar_t>;
-    TORCH_INTERNAL_ASSERT(acc.scalar_type() == c10::CppTypeToScalarType<acc_t>::value);
     const scalar_t* sp = src.const_data_ptr<scalar_t>();
-    acc_t* ap = acc.data_ptr<acc_t>();
-    // Rows of one slot target distinct output rows, so the threads never write the same row.
-    at::parallel_for(begin, end, 512, [&](int64_t b, int64_t e) {
-      for (int64_t r = b; r < e; ++r) {
-        if (ip[r] < 0) continue;
-        const scalar_t* row = sp + r * channels;
-        acc_t* out = ap + static_cast<int64_t>(ip[r]) * channels;
-        for (int64_t c = 0; c < channels; ++c) out[c] += static_cast<acc_t>(row[c]);
+    const scalar_t* bp = base.defined() ? base.const_data_ptr<scalar_t>() : nullptr;
+    scalar_t* op = out.data_ptr<scalar_t>();
+    // Each output row is summed by one thread in a fixed order: deterministic, race-free.
+    at::parallel_for(0, rows, 256, [&](int64_t begin, int64_t end) {
+      std::vector<acc_t> acc(channels);
+      for (int64_t r = begin; r < end; ++r) {
+        TORCH_CHECK_VALUE(pp[r] <= pp[r + 1], "m3net.sparse_conv: CSR pointers must be non-decreasing");
+        if (bp != nullptr) {
+          for (int64_t c = 0; c < channels; ++c) acc[c] = static_cast<acc_t>(bp[r * channels + c]);
+        } else {
+          std::fill(acc.begin(), acc.end(), acc_t(0));
+        }
+        for (int64_t j = pp[r]; j < pp[r + 1]; ++j) {
+          const scalar_t* row = sp + static_cast<int64_t>(qp[j]) * channels;
+          for (int64_t c = 0; c < channels; ++c) acc[c] += static_cast<acc_t>(row[c]);
+        }
+        for (int64_t c = 0; c < channels; ++c) op[r * channels + c] = static_cast<scalar_t>(acc[c]);
       }
     });
   });
+  return out;
 }
 
-const RowKernels kCpuRowKernels{&gather_cpu, &scatter_add_cpu, /*has_atomic_scatter=*/false};
+const RowKernels kCpuRowKernels{&gather_cpu, &reduce_cpu, /*atomic_scatter_add=*/nullptr};
 
 at::Tensor sparse_conv_cpu(const at::Tensor& feats, const at::Tensor& weight, const at::Tensor& in_idx,
-                           const at::Tensor& out_idx, const at::Tensor& slot_kernel, at::IntArrayRef group_slots,
-                           at::IntArrayRef group_rows, int64_t num_out, int64_t identity_offset, bool deterministic) {
-  return sparse_conv_forward(feats, weight, in_idx, out_idx, slot_kernel, group_slots, group_rows, num_out,
-                             identity_offset, deterministic, kCpuRowKernels);
+                           const at::Tensor& out_idx, const at::Tensor& in_ptr, const at::Tensor& in_pos,
+                           const at::Tensor& out_ptr, const at::Tensor& out_pos, const at::Tensor& slot_kernel,
+                           at::IntArrayRef group_slots, at::IntArrayRef group_rows, int64_t num_out,
+                           int64_t identity_offset, bool deterministic) {
+  const PairLists pairs{in_idx, out_idx, in_ptr, in_pos, out_ptr, out_pos, slot_kernel};
+  return sparse_conv_forward(feats, weight, pairs, group_slots, group_rows, num_out, identity_offset, deterministic,
+                             kCpuRowKernels);
 }
 
 std::tuple<at::Tensor, at::Tensor> sparse_conv_backward_cpu(
     const at::Tensor& grad_out, const at::Tensor& feats, const at::Tensor& weight, const at::Tensor& in_idx,
-    const at::Tensor& out_idx, const at::Tensor& slot_kernel, at::IntArrayRef group_slots,
+    const at::Tensor& out_idx, const at::Tensor& in_ptr, const at::Tensor& in_pos, const at::Tensor& out_ptr,
+    const at::Tensor& out_pos, const at::Tensor& slot_kernel, at::IntArrayRef group_slots,
     at::IntArrayRef group_rows, int64_t identity_offset, bool deterministic, std::array<bool, 2> output_mask) {
-  return sparse_conv_backward(grad_out, feats, weight, in_idx, out_idx, slot_kernel, group_slots, group_rows,
-                              identity_offset, deterministic, output_mask, kCpuRowKernels);
+  const PairLists pairs{in_idx, out_idx, in_ptr, in_pos, out_ptr, out_pos, slot_kernel};
+  return sparse_conv_backward(grad_out, feats, weight, pairs, group_slots, group_rows, identity_offset,
+                              deterministic, output_mask, kCpuRowKernels);
 }
 
 }  // namespace

@@ -1,4 +1,5 @@
 """Typed wrappers around the m3net custom ops (torch.ops.m3net.*)."""
+from .projection import PointPixelPairs, project_points, sample_image_features
 from .voxel import (
     HashTable,
     gather_rows,
@@ -12,6 +13,9 @@ from .voxel import (
 
 __all__ = [
     "HashTable",
+    "PointPixelPairs",
+    "project_points",
+    "sample_image_features",
     "gather_rows",
     "hash_build",
     "hash_query",

@@ -21,6 +21,8 @@ SITE=/tmp/m3net-site
 if [ -d .device/wheels ]; then
   python3 -m pip install -q --no-index --no-deps --target "$SITE" .device/wheels/*.whl >>"$OUT/install.log" 2>&1
 fi
+# First half of the split spconv wheel: park it in /tmp for the next (warm) call.
+if [ -d .device/spconv_a ]; then cp -r .device/spconv_a /tmp/ && log "spconv part A parked in /tmp"; fi
 # spconv (peer), reassembled from the two carried halves (see RESULTS.md for why it is split).
 if [ -d /tmp/spconv_a ] && [ -d .device/spconv_b ]; then
   whl=$(cat .device/spconv_b/NAME)

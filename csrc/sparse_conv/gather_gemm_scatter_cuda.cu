@@ -1,4 +1,5 @@
-// CUDA row kernels of the sparse-convolution pipeline (gather rows, scatter-add rows) and the
+// CUDA row kernels of the sparse-convolution pipeline (gather rows; reduce product rows into
+// output rows, or scatter them with atomics) and the
 // CUDA registration. The GEMMs between them are ATen's (cuBLAS, tensor cores for fp16/bf16 and
 // for fp32 when TF32 is allowed); the pipeline itself lives in gather_gemm_scatter.cpp.
 #include <ATen/ATen.h>
@@ -93,76 +94,163 @@ at::Tensor gather_cuda(const at::Tensor& src, const at::Tensor& idx_in) {
   return dst;
 }
 
-// acc[idx[r]] += src[r] for r in [begin, end); acc_t is the accumulation type (float for halves).
-template <typename scalar_t, typename acc_t, bool kAtomic>
-__global__ void scatter_add_rows_kernel(const scalar_t* __restrict__ src, const int32_t* __restrict__ idx,
-                                        acc_t* __restrict__ acc, int64_t begin, int64_t end, int64_t channels,
-                                        int lane_bits, int64_t num_acc) {
+// kVec consecutive channels moved as one aligned word.
+template <typename scalar_t, int kVec>
+struct alignas(sizeof(scalar_t) * kVec) Pack {
+  scalar_t v[kVec];
+};
+
+// out[r] = base[r] + sum_{j in [ptr[r], ptr[r+1])} src[pos[j]], summed in acc_t registers, kVec
+// channels per thread; each output row is written once (no atomics, fixed order).
+template <typename scalar_t, typename acc_t, int kVec>
+__global__ void reduce_rows_kernel(const scalar_t* __restrict__ src, const int64_t* __restrict__ ptr,
+                                   const int32_t* __restrict__ pos, const scalar_t* __restrict__ base,
+                                   scalar_t* __restrict__ out, int64_t rows, int64_t words, int lane_bits,
+                                   int64_t num_src) {
+  using P = Pack<scalar_t, kVec>;
   const int64_t lanes = int64_t(1) << lane_bits;
   const int64_t lane = threadIdx.x & (lanes - 1);
   const int64_t rows_per_block = blockDim.x >> lane_bits;
-  for (int64_t r = begin + blockIdx.x * rows_per_block + (threadIdx.x >> lane_bits); r < end;
+  const P* src_w = reinterpret_cast<const P*>(src);
+  const P* base_w = reinterpret_cast<const P*>(base);
+  P* out_w = reinterpret_cast<P*>(out);
+  for (int64_t r = blockIdx.x * rows_per_block + (threadIdx.x >> lane_bits); r < rows;
+       r += static_cast<int64_t>(gridDim.x) * rows_per_block) {
+    const int64_t begin = ptr[r], end = ptr[r + 1];
+    for (int64_t w = lane; w < words; w += lanes) {
+      acc_t acc[kVec];
+      if (base != nullptr) {
+        const P b = base_w[r * words + w];
+#pragma unroll
+        for (int i = 0; i < kVec; ++i) acc[i] = static_cast<acc_t>(b.v[i]);
+      } else {
+#pragma unroll
+        for (int i = 0; i < kVec; ++i) acc[i] = acc_t(0);
+      }
+      for (int64_t j = begin; j < end; ++j) {
+        const int32_t q = pos[j];
+        CUDA_KERNEL_ASSERT(q >= 0 && q < num_src);
+        const P x = src_w[static_cast<int64_t>(q) * words + w];
+#pragma unroll
+        for (int i = 0; i < kVec; ++i) acc[i] += static_cast<acc_t>(x.v[i]);
+      }
+      P o;
+#pragma unroll
+      for (int i = 0; i < kVec; ++i) o.v[i] = static_cast<scalar_t>(acc[i]);
+      out_w[r * words + w] = o;
+    }
+  }
+}
+
+template <typename scalar_t, int kVec>
+void launch_reduce(const at::Tensor& src, const at::Tensor& ptr, const at::Tensor& pos, const at::Tensor& base,
+                   at::Tensor& out, int64_t rows) {
+  using acc_t = at::opmath_type<scalar_t>;
+  const int64_t words = src.size(1) / kVec;
+  const auto tiling = tile_rows(rows, words);
+  reduce_rows_kernel<scalar_t, acc_t, kVec>
+      <<<static_cast<unsigned>(tiling.blocks), kThreads, 0, c10::cuda::getCurrentCUDAStream()>>>(
+          src.const_data_ptr<scalar_t>(), ptr.const_data_ptr<int64_t>(), pos.const_data_ptr<int32_t>(),
+          base.defined() ? base.const_data_ptr<scalar_t>() : nullptr, out.data_ptr<scalar_t>(), rows, words,
+          tiling.lane_bits, src.size(0));
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+}
+
+at::Tensor reduce_cuda(const at::Tensor& src_in, const at::Tensor& ptr_in, const at::Tensor& pos_in,
+                       const at::Tensor& base_in, int64_t rows) {
+  const c10::cuda::CUDAGuard device_guard(src_in.device());
+  const auto src = src_in.contiguous();
+  const auto ptr = ptr_in.contiguous();
+  const auto pos = pos_in.contiguous();
+  const auto base = base_in.defined() ? base_in.contiguous() : at::Tensor();
+  auto out = at::empty({rows, src.size(1)}, src.options());
+  if (rows == 0 || src.size(1) == 0) return out;
+  const int64_t channels = src.size(1);
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, src.scalar_type(), "sparse_conv_reduce_cuda", [&] {
+    // The widest pack (<= 16 bytes) that divides the channels and keeps every row aligned.
+    const void* ptrs[] = {src.const_data_ptr(), out.const_data_ptr(),
+                          base.defined() ? base.const_data_ptr() : out.const_data_ptr()};
+    auto fits = [&](int vec) {
+      const int64_t bytes = vec * static_cast<int64_t>(sizeof(scalar_t));
+      if (bytes > 16 || channels % vec != 0) return false;
+      for (const void* p : ptrs) {
+        if (reinterpret_cast<uintptr_t>(p) % bytes != 0) return false;
+      }
+      return true;
+    };
+    if (fits(8)) {
+      launch_reduce<scalar_t, 8>(src, ptr, pos, base, out, rows);
+    } else if (fits(4)) {
+      launch_reduce<scalar_t, 4>(src, ptr, pos, base, out, rows);
+    } else if (fits(2)) {
+      launch_reduce<scalar_t, 2>(src, ptr, pos, base, out, rows);
+    } else {
+      launch_reduce<scalar_t, 1>(src, ptr, pos, base, out, rows);
+    }
+  });
+  return out;
+}
+
+// acc[idx[r]] += src[r] with float atomics (acc_t: fp32 for half types).
+template <typename scalar_t, typename acc_t>
+__global__ void atomic_scatter_add_kernel(const scalar_t* __restrict__ src, const int32_t* __restrict__ idx,
+                                          acc_t* __restrict__ acc, int64_t rows, int64_t channels, int lane_bits,
+                                          int64_t num_acc) {
+  const int64_t lanes = int64_t(1) << lane_bits;
+  const int64_t lane = threadIdx.x & (lanes - 1);
+  const int64_t rows_per_block = blockDim.x >> lane_bits;
+  for (int64_t r = blockIdx.x * rows_per_block + (threadIdx.x >> lane_bits); r < rows;
        r += static_cast<int64_t>(gridDim.x) * rows_per_block) {
     const int32_t o = idx[r];
     if (o < 0) continue;
     CUDA_KERNEL_ASSERT(o < num_acc);
     const scalar_t* s = src + r * channels;
     acc_t* a = acc + static_cast<int64_t>(o) * channels;
-    for (int64_t c = lane; c < channels; c += lanes) {
-      const acc_t v = static_cast<acc_t>(s[c]);
-      if constexpr (kAtomic) {
-        atomicAdd(a + c, v);
-      } else {
-        a[c] += v;
-      }
-    }
+    for (int64_t c = lane; c < channels; c += lanes) atomicAdd(a + c, static_cast<acc_t>(s[c]));
   }
 }
 
-void scatter_add_cuda(const at::Tensor& src_in, const at::Tensor& idx_in, at::Tensor& acc, int64_t begin, int64_t end,
-                      bool atomic) {
+void atomic_scatter_add_cuda(const at::Tensor& src_in, const at::Tensor& idx_in, at::Tensor& acc) {
   const c10::cuda::CUDAGuard device_guard(src_in.device());
-  if (end <= begin || src_in.size(1) == 0) return;
+  const int64_t rows = src_in.size(0), channels = src_in.size(1);
+  if (rows == 0 || channels == 0) return;
   const auto src = src_in.contiguous();
   const auto idx = idx_in.contiguous();
   TORCH_INTERNAL_ASSERT(acc.is_contiguous());
-  const int64_t channels = src.size(1);
-  const auto tiling = tile_rows(end - begin, channels);
-  const auto stream = c10::cuda::getCurrentCUDAStream();
+  const auto tiling = tile_rows(rows, channels);
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, src.scalar_type(), "sparse_conv_scatter_cuda", [&] {
     using acc_t = at::opmath_type<scalar_t>;
     TORCH_INTERNAL_ASSERT(acc.scalar_type() == c10::CppTypeToScalarType<acc_t>::value);
-    const auto* sp = src.const_data_ptr<scalar_t>();
-    const auto* ip = idx.const_data_ptr<int32_t>();
-    auto* ap = acc.data_ptr<acc_t>();
-    if (atomic) {
-      scatter_add_rows_kernel<scalar_t, acc_t, true><<<static_cast<unsigned>(tiling.blocks), kThreads, 0, stream>>>(
-          sp, ip, ap, begin, end, channels, tiling.lane_bits, acc.size(0));
-    } else {
-      scatter_add_rows_kernel<scalar_t, acc_t, false><<<static_cast<unsigned>(tiling.blocks), kThreads, 0, stream>>>(
-          sp, ip, ap, begin, end, channels, tiling.lane_bits, acc.size(0));
-    }
+    atomic_scatter_add_kernel<scalar_t, acc_t>
+        <<<static_cast<unsigned>(tiling.blocks), kThreads, 0, c10::cuda::getCurrentCUDAStream()>>>(
+            src.const_data_ptr<scalar_t>(), idx.const_data_ptr<int32_t>(), acc.data_ptr<acc_t>(), rows, channels,
+            tiling.lane_bits, acc.size(0));
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   });
 }
 
-const RowKernels kCudaRowKernels{&gather_cuda, &scatter_add_cuda, /*has_atomic_scatter=*/true};
+const RowKernels kCudaRowKernels{&gather_cuda, &reduce_cuda, &atomic_scatter_add_cuda};
 
 at::Tensor sparse_conv_cuda(const at::Tensor& feats, const at::Tensor& weight, const at::Tensor& in_idx,
-                            const at::Tensor& out_idx, const at::Tensor& slot_kernel, at::IntArrayRef group_slots,
-                            at::IntArrayRef group_rows, int64_t num_out, int64_t identity_offset, bool deterministic) {
+                            const at::Tensor& out_idx, const at::Tensor& in_ptr, const at::Tensor& in_pos,
+                            const at::Tensor& out_ptr, const at::Tensor& out_pos, const at::Tensor& slot_kernel,
+                            at::IntArrayRef group_slots, at::IntArrayRef group_rows, int64_t num_out,
+                            int64_t identity_offset, bool deterministic) {
   const c10::cuda::CUDAGuard device_guard(feats.device());
-  return sparse_conv_forward(feats, weight, in_idx, out_idx, slot_kernel, group_slots, group_rows, num_out,
-                             identity_offset, deterministic, kCudaRowKernels);
+  const PairLists pairs{in_idx, out_idx, in_ptr, in_pos, out_ptr, out_pos, slot_kernel};
+  return sparse_conv_forward(feats, weight, pairs, group_slots, group_rows, num_out, identity_offset, deterministic,
+                             kCudaRowKernels);
 }
 
 std::tuple<at::Tensor, at::Tensor> sparse_conv_backward_cuda(
     const at::Tensor& grad_out, const at::Tensor& feats, const at::Tensor& weight, const at::Tensor& in_idx,
-    const at::Tensor& out_idx, const at::Tensor& slot_kernel, at::IntArrayRef group_slots,
+    const at::Tensor& out_idx, const at::Tensor& in_ptr, const at::Tensor& in_pos, const at::Tensor& out_ptr,
+    const at::Tensor& out_pos, const at::Tensor& slot_kernel, at::IntArrayRef group_slots,
     at::IntArrayRef group_rows, int64_t identity_offset, bool deterministic, std::array<bool, 2> output_mask) {
   const c10::cuda::CUDAGuard device_guard(feats.device());
-  return sparse_conv_backward(grad_out, feats, weight, in_idx, out_idx, slot_kernel, group_slots, group_rows,
-                              identity_offset, deterministic, output_mask, kCudaRowKernels);
+  const PairLists pairs{in_idx, out_idx, in_ptr, in_pos, out_ptr, out_pos, slot_kernel};
+  return sparse_conv_backward(grad_out, feats, weight, pairs, group_slots, group_rows, identity_offset,
+                              deterministic, output_mask, kCudaRowKernels);
 }
 
 }  // namespace

@@ -235,10 +235,16 @@ def make_steps(engine: str, model: nn.Module, head: nn.Module, data, batch_size:
 
 
 def build_model(engine: str, device: str, preset: str) -> nn.Module:
+    """engine: m3net (deterministic reduction), m3net_atomic (float-atomic scatter), spconv, reference."""
     cfg = MINKUNET_PRESETS[preset]
     if engine == "spconv":
         return build_spconv_minkunet(4, cfg["channels"], cfg["layers"]).to(device)
-    return MinkUNet(in_channels=4, **cfg).to(device)
+    model = MinkUNet(in_channels=4, **cfg).to(device)
+    if engine == "m3net_atomic":
+        for module in model.modules():
+            if hasattr(module, "deterministic"):
+                module.deterministic = False
+    return model
 
 
 def run_engine(engine: str, device: str, batch_size: int, precision: str, data, args) -> list[dict]:
@@ -352,19 +358,20 @@ def summary_table(rows: list[dict]) -> str:
     def mem(r):
         return f"{r['peak_mem_mib']:.0f}" if r and "peak_mem_mib" in r else "-"
 
-    lines = ["", "mode       batch precision  | m3net ms  spconv ms  reference ms | m3net/spconv | peak MiB m3net/spconv/ref",
-             "-" * 112]
+    lines = ["", "mode       batch precision  | m3net ms  spconv ms  reference ms | m3net/spconv | peak MiB m3net/spconv/ref"
+             " | m3net_atomic ms", "-" * 130]
     for mode in ("inference", "train"):
         for batch in (1, 4):
             for precision in ("fp32", "amp_fp16"):
-                m, s, r = (find(e, "cuda", batch, precision, mode) for e in ("m3net", "spconv", "reference"))
+                m, s, r, a = (find(e, "cuda", batch, precision, mode)
+                              for e in ("m3net", "spconv", "reference", "m3net_atomic"))
                 if m is None and s is None and r is None:
                     continue
                 ratio = "-"
                 if m and s and "error" not in m and "error" not in s:
                     ratio = f"{m['median_ms'] / s['median_ms']:.2f}x"
                 lines.append(f"{mode:<10} {batch:>5} {precision:<9}  | {cell(m):>8} {cell(s):>10} {cell(r):>13} | "
-                             f"{ratio:>12} | {mem(m)}/{mem(s)}/{mem(r)}")
+                             f"{ratio:>12} | {mem(m)}/{mem(s)}/{mem(r)} | {cell(a)}")
     cpu = [r for r in rows if r["device"] == "cpu"]
     for r in cpu:
         lines.append(f"{r['mode']:<10} {r['batch']:>5} {r['precision']:<9}  | {cell(r):>8} (m3net on CPU, "
@@ -393,7 +400,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--warmup", type=int, default=5, help="warm-up iterations per GPU configuration")
     parser.add_argument("--cpu-iters", type=int, default=2, help="timed iterations on the CPU (0: skip the CPU)")
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 4])
-    parser.add_argument("--engines", nargs="+", default=["m3net", "spconv", "reference"])
+    parser.add_argument("--engines", nargs="+", default=["m3net", "m3net_atomic", "spconv", "reference"])
     parser.add_argument("--preset", default="spunet", choices=sorted(MINKUNET_PRESETS))
     parser.add_argument("--verbose", action="store_true")
     args = parser.parse_args(argv)

@@ -43,7 +43,7 @@ def _spunet_parameter_count(in_channels=4, channels=(32, 64, 128, 256, 256, 128,
     return total
 
 
-def _random_batch(num_samples=2, points=1500, seed=0):
+def _random_batch(num_samples=2, points=600, seed=0):
     g = torch.Generator().manual_seed(seed)
     pts = (torch.rand(num_samples * points, 4, generator=g) - 0.5) * torch.tensor([6.0, 6.0, 2.0, 1.0])
     batch = torch.arange(num_samples).repeat_interleave(points)

@@ -221,9 +221,10 @@ def test_gradcheck_float64(name):
     assert torch.autograd.gradcheck(lambda f, w: sparse_conv(f, w, kmap), (feats, weight))
 
 
-def _op_args(kmap, feats, weight, deterministic=False):
-    return (feats, weight, kmap.in_idx, kmap.out_idx, kmap.slot_kernel, list(kmap.group_slots),
-            list(kmap.group_rows), kmap.num_out, kmap.identity_offset, deterministic)
+def _op_args(kmap, feats, weight, deterministic=True):
+    return (feats, weight, kmap.in_idx, kmap.out_idx, kmap.in_ptr, kmap.in_pos, kmap.out_ptr, kmap.out_pos,
+            kmap.slot_kernel, list(kmap.group_slots), list(kmap.group_rows), kmap.num_out, kmap.identity_offset,
+            deterministic)
 
 
 @pytest.mark.parametrize("name", ["submanifold_k3", "strided_k2", "transposed_k2"])
@@ -365,7 +366,7 @@ def test_bad_inputs_raise_value_errors():
     with pytest.raises(ValueError, match="must be Int"):
         kernel_map_neighbors(table, coords.long(), 3)
     args = list(_op_args(kmap, feats, weight))
-    args[5] = args[5][:-1]  # group_slots no longer describes in_idx
+    args[9] = args[9][:-1]  # group_slots no longer describes in_idx
     with pytest.raises(ValueError, match="entries|pair rows"):
         torch.ops.m3net.sparse_conv.default(*args)
     args = list(_op_args(kmap, feats, weight))
@@ -373,7 +374,7 @@ def test_bad_inputs_raise_value_errors():
     with pytest.raises(ValueError, match="outside"):
         torch.ops.m3net.sparse_conv.default(*args)
     args = list(_op_args(kmap, feats, weight))
-    args[7] = len(coords) + 1
+    args[11] = len(coords) + 1
     with pytest.raises(ValueError, match="identity"):
         torch.ops.m3net.sparse_conv.default(*args)
     with pytest.raises(ValueError, match="int32"):
@@ -422,7 +423,8 @@ def test_cuda_autocast_float16_close_to_float32():
         out = sparse_conv(feats, weight, kmap)
     assert out.dtype == torch.float16
     expected = sparse_conv(feats.double(), weight.double(), kmap).float()
-    torch.testing.assert_close(out.float(), expected, rtol=1e-2, atol=2e-2)
+    # fp16 keeps 11 mantissa bits: compare against the output's scale, not element by element.
+    torch.testing.assert_close(out.float(), expected, rtol=0, atol=5e-3 * float(expected.abs().max()))
 
 
 @CUDA

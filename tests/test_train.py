@@ -284,3 +284,17 @@ def test_clear_errors(tiny_overrides, tmp_path):
     assert resolve_device("auto").type in ("cpu", "cuda")
     with pytest.raises(ValueError, match="backbone"):
         build_model({"backbone": {"name": "pointnet++"}}, torch.ones(1, 3, dtype=torch.bool))
+
+
+def test_tensorboard_missing_only_warns(monkeypatch, tmp_path):
+    import sys
+    from types import SimpleNamespace
+
+    from m3net.engine import TensorBoardHook
+
+    monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", None)  # makes the import fail
+    hook = TensorBoardHook(enabled=True)
+    with pytest.warns(UserWarning, match="TensorBoard logging disabled"):
+        hook.before_train(SimpleNamespace(is_main=True, run_dir=tmp_path, global_step=0))
+    assert hook.writer is None
+    hook.after_iter(SimpleNamespace(global_step=10), {"loss": 1.0})  # no writer: a no-op

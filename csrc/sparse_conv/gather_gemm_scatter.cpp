@@ -58,18 +58,18 @@ void check_sparse_conv_inputs(const at::Tensor& feats, const at::Tensor& weight,
   TORCH_CHECK_VALUE(pairs.slot_kernel.size(0) == layout.num_slots, op, ": the groups describe ", layout.num_slots,
                     " slots but slot_kernel has ", pairs.slot_kernel.size(0), " entries");
   TORCH_CHECK_VALUE(num_out >= 0, op, ": `num_out` must be >= 0, got ", num_out);
-  TORCH_CHECK_VALUE(pairs.in_ptr.size(0) == feats.size(0) + 1 && pairs.out_ptr.size(0) == num_out + 1, op,
-                    ": in_ptr/out_ptr must have num_in + 1 = ", feats.size(0) + 1, " / num_out + 1 = ", num_out + 1,
-                    " entries, got ", pairs.in_ptr.size(0), " / ", pairs.out_ptr.size(0));
-  TORCH_CHECK_VALUE(pairs.in_pos.size(0) == pairs.out_pos.size(0) && pairs.in_pos.size(0) <= layout.num_rows, op,
-                    ": in_pos and out_pos must list the same pairs (got ", pairs.in_pos.size(0), " and ",
-                    pairs.out_pos.size(0), " entries for ", layout.num_rows, " pair rows)");
   TORCH_CHECK_VALUE(identity_offset >= -1 && identity_offset < weight.size(0), op,
                     ": `identity_offset` must be -1 or a weight index in [0, ", weight.size(0), "), got ",
                     identity_offset);
   TORCH_CHECK_VALUE(identity_offset < 0 || num_out == feats.size(0), op,
                     ": an identity offset maps rows to themselves, so num_out (", num_out,
                     ") must equal the number of input rows (", feats.size(0), ")");
+  TORCH_CHECK_VALUE(pairs.in_ptr.size(0) == feats.size(0) + 1 && pairs.out_ptr.size(0) == num_out + 1, op,
+                    ": in_ptr/out_ptr must have num_in + 1 = ", feats.size(0) + 1, " / num_out + 1 = ", num_out + 1,
+                    " entries, got ", pairs.in_ptr.size(0), " / ", pairs.out_ptr.size(0));
+  TORCH_CHECK_VALUE(pairs.in_pos.size(0) == pairs.out_pos.size(0) && pairs.in_pos.size(0) <= layout.num_rows, op,
+                    ": in_pos and out_pos must list the same pairs (got ", pairs.in_pos.size(0), " and ",
+                    pairs.out_pos.size(0), " entries for ", layout.num_rows, " pair rows)");
   TORCH_CHECK_VALUE(feats.size(0) < (int64_t(1) << 31) && num_out < (int64_t(1) << 31) &&
                         layout.num_rows < (int64_t(1) << 31), op, ": at most 2^31 - 1 rows per tensor");
 }

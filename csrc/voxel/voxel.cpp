@@ -19,6 +19,23 @@
 namespace m3net {
 namespace {
 
+// ---- voxelize ---------------------------------------------------------------------------------
+//
+// Pipeline (each step one pass over memory, at most one parallel region each):
+//   1. per point: exact floor(p / size) per axis -> a fixed-layout packed key (hash.h's pack_key)
+//      plus the per-chunk extent (min/max of b and of p / size). Any bad input only sets a flag;
+//      a slow, exact re-scan (report_voxelize_error) then names the first offending point.
+//   2. per point: the packed key -> a dense key (each field minus its minimum, packed into just
+//      the bits its range needs: ~32 bits for a scan at 0.05 m instead of 63) with the point
+//      index in the low bits of the same uint64, and a per-chunk histogram of the top bits.
+//   3. stable parallel partition by the top bits (MSD) into cache-sized buckets.
+//   4. per bucket: LSD radix sort on the remaining bits (insertion sort for tiny buckets), and
+//      a count of distinct keys.
+//   5. per bucket: outputs; coords decode straight from the dense key.
+// No comparison sort anywhere, and sorting uint64s with the index packed in moves 8 bytes per
+// point per pass instead of 16. When key bits + index bits exceed 64 (enormous extents), a
+// {key, index} pair layout runs the same code.
+
 // Lower an atomic "first offending index" to the smallest index seen by any thread.
 void atomic_min(std::atomic<int64_t>& target, int64_t value) {
   int64_t prev = target.load(std::memory_order_relaxed);
@@ -40,8 +57,299 @@ void for_each_chunk(int64_t n, int64_t num_chunks, const F& fn) {
 }
 
 int64_t pick_num_chunks(int64_t n) {
-  constexpr int64_t kMinRowsPerChunk = 16384;
+  constexpr int64_t kMinRowsPerChunk = 32768;
   return std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), n / kMinRowsPerChunk));
+}
+
+int bit_width(uint64_t v) {  // bits needed to store 0..v
+  int bits = 0;
+  while (bits < 64 && (v >> bits) != 0) ++bits;
+  return bits;
+}
+
+// floor(q) for |q| < 2^62 without a libm call (std::floor is a call unless built for SSE4.1).
+inline int64_t floor_to_int(double q) {
+  const int64_t t = static_cast<int64_t>(q);  // truncates towards zero
+  return t - (q < static_cast<double>(t));
+}
+
+// Slow path, only run once the fast pass saw bad input: the exact checks (and message order) of
+// the reference semantics -- bad batch index first, then the first non-finite point, then the
+// first point outside the index range (for each point, its first offending axis decides).
+template <typename scalar_t>
+[[noreturn]] void report_voxelize_error(const at::Tensor& points, const at::Tensor& batch, const double* vs_ptr,
+                                        bool shared_size, int64_t num_samples) {
+  constexpr const char* op = "m3net.voxelize";
+  const int64_t n = points.size(0);
+  const auto pts = points.accessor<scalar_t, 2>();
+  const auto bat = batch.accessor<int64_t, 1>();
+  int64_t first_bad_batch = n, first_nonfinite = n, first_overflow = n;
+  for (int64_t i = 0; i < n; ++i) {
+    const int64_t b = bat[i];
+    if (b < 0 || b >= num_samples) {
+      first_bad_batch = std::min(first_bad_batch, i);
+      continue;
+    }
+    const double* row_size = vs_ptr + 3 * (shared_size ? 0 : b);
+    for (int d = 0; d < 3; ++d) {
+      const double p = static_cast<double>(pts[i][d]);
+      const double q = p / row_size[d];
+      if (!(q >= static_cast<double>(kCoordMin) && q < static_cast<double>(kCoordMax + 1))) {
+        int64_t& first = std::isfinite(p) ? first_overflow : first_nonfinite;
+        first = std::min(first, i);
+        break;
+      }
+    }
+  }
+  if (const int64_t i = first_bad_batch; i < n) {
+    TORCH_CHECK_VALUE(false, op, ": point ", i, " has batch index ", bat[i],
+                      (shared_size ? " (valid: 0.." : " but voxel_size has one row per sample (valid: 0.."),
+                      num_samples - 1, ")");
+  }
+  if (const int64_t i = first_nonfinite; i < n) {
+    TORCH_CHECK_VALUE(false, op, ": point ", i, " has a non-finite coordinate (",
+                      static_cast<double>(pts[i][0]), ", ", static_cast<double>(pts[i][1]), ", ",
+                      static_cast<double>(pts[i][2]), "); drop NaN/inf points before voxelizing");
+  }
+  if (const int64_t i = first_overflow; i < n) {
+    const int64_t b = shared_size ? 0 : bat[i];
+    TORCH_CHECK_VALUE(false, op, ": point ", i, " at (", static_cast<double>(pts[i][0]), ", ",
+                      static_cast<double>(pts[i][1]), ", ", static_cast<double>(pts[i][2]),
+                      ") with voxel size (", vs_ptr[3 * b], ", ", vs_ptr[3 * b + 1], ", ",
+                      vs_ptr[3 * b + 2], ") falls outside the voxel index range [", kCoordMin, ", ",
+                      kCoordMax, "] per axis; crop the scan or use a larger voxel size");
+  }
+  TORCH_CHECK(false, op, ": internal error: the fast pass flagged input that the exact check accepts");
+}
+
+// Per-chunk extent seen by pass 1 (min/max of p / size rather than of the integer index: floor
+// is monotonic, so floor(min q) == min floor(q), and minsd/maxsd are single instructions).
+struct Extent {
+  int64_t b_lo = INT64_MAX, b_hi = INT64_MIN;
+  double q_lo[3] = {HUGE_VAL, HUGE_VAL, HUGE_VAL}, q_hi[3] = {-HUGE_VAL, -HUGE_VAL, -HUGE_VAL};
+  bool bad = false;
+};
+
+// Pass 1 over rows [begin, end): fixed-layout packed keys into `out`; stops at the first bad row.
+template <typename scalar_t, bool kSharedSize>
+void voxel_keys_pass(const scalar_t* pts, int64_t s0, int64_t s1, const int64_t* bat, int64_t bs,
+                     const double* vs_ptr, int64_t num_samples, int64_t begin, int64_t end, uint64_t* out,
+                     Extent& ext) {
+  constexpr double lo = static_cast<double>(kCoordMin), hi = static_cast<double>(kCoordMax + 1);
+  const double v0 = vs_ptr[0], v1 = vs_ptr[1], v2 = vs_ptr[2];
+  int64_t b_lo = ext.b_lo, b_hi = ext.b_hi;
+  double qlo0 = ext.q_lo[0], qlo1 = ext.q_lo[1], qlo2 = ext.q_lo[2];
+  double qhi0 = ext.q_hi[0], qhi1 = ext.q_hi[1], qhi2 = ext.q_hi[2];
+  for (int64_t i = begin; i < end; ++i) {
+    const int64_t b = bat[i * bs];
+    if (static_cast<uint64_t>(b) >= static_cast<uint64_t>(num_samples)) {
+      ext.bad = true;
+      break;
+    }
+    const double* size = kSharedSize ? nullptr : vs_ptr + 3 * b;
+    const scalar_t* row = pts + i * s0;
+    // Division (not a reciprocal multiply) so the index equals floor(p / size) exactly. The range
+    // test also rejects NaN/inf, and comes before the float->int conversion (UB out of range).
+    const double q0 = static_cast<double>(row[0]) / (kSharedSize ? v0 : size[0]);
+    const double q1 = static_cast<double>(row[s1]) / (kSharedSize ? v1 : size[1]);
+    const double q2 = static_cast<double>(row[2 * s1]) / (kSharedSize ? v2 : size[2]);
+    if (!((q0 >= lo) & (q0 < hi) & (q1 >= lo) & (q1 < hi) & (q2 >= lo) & (q2 < hi))) {
+      ext.bad = true;
+      break;
+    }
+    b_lo = std::min(b_lo, b);
+    b_hi = std::max(b_hi, b);
+    qlo0 = std::min(qlo0, q0), qhi0 = std::max(qhi0, q0);
+    qlo1 = std::min(qlo1, q1), qhi1 = std::max(qhi1, q1);
+    qlo2 = std::min(qlo2, q2), qhi2 = std::max(qhi2, q2);
+    out[i] = static_cast<uint64_t>(pack_key(b, floor_to_int(q0), floor_to_int(q1), floor_to_int(q2)));
+  }
+  ext.b_lo = b_lo, ext.b_hi = b_hi;
+  ext.q_lo[0] = qlo0, ext.q_lo[1] = qlo1, ext.q_lo[2] = qlo2;
+  ext.q_hi[0] = qhi0, ext.q_hi[1] = qhi1, ext.q_hi[2] = qhi2;
+}
+
+// Sort element layouts. Packed: one uint64 = dense key << index_bits | point index (the common
+// case). Pair: {key, index} for keys too wide to share a word with the index.
+struct PackedLayout {
+  using Elem = uint64_t;
+  int index_bits;
+  Elem make(uint64_t key, uint64_t index) const { return key << index_bits | index; }
+  uint64_t key(Elem e) const { return e >> index_bits; }
+  uint64_t index(Elem e) const { return e & ((uint64_t(1) << index_bits) - 1); }
+  uint64_t key_bits_from(Elem e, int shift) const { return e >> (index_bits + shift); }
+};
+struct PairLayout {
+  struct Elem {
+    uint64_t k, i;
+  };
+  Elem make(uint64_t key, uint64_t index) const { return {key, index}; }
+  uint64_t key(Elem e) const { return e.k; }
+  uint64_t index(Elem e) const { return e.i; }
+  uint64_t key_bits_from(Elem e, int shift) const { return e.k >> shift; }
+};
+
+// Dense key layout: field f occupies `width[f]` bits at `shift[f]` (b, x, y, z from high to low),
+// holding (value - min). Bit fields rather than mixed radix so decoding is shifts, not divisions.
+struct DenseKey {
+  int64_t min[4];
+  int width[4], shift[4];
+  int bits;
+};
+
+constexpr int kMaxInnerDigitBits = 10;  // inner LSD histograms: 1024 counters, L1-resident
+constexpr int64_t kInsertionSortMax = 48;
+
+// Sort data[0, n) by key bits [0, passes * digit_bits) in place (all higher key bits are equal
+// within a bucket); `tmp` is scratch of n elements. Stable.
+template <typename L>
+void sort_bucket(const L& lay, typename L::Elem* data, typename L::Elem* tmp, int64_t n, int passes,
+                 int digit_bits, uint32_t* hist /* passes << digit_bits counters */) {
+  using Elem = typename L::Elem;
+  if (passes == 0) return;
+  if (n <= kInsertionSortMax) {
+    for (int64_t i = 1; i < n; ++i) {
+      const Elem e = data[i];
+      const uint64_t k = lay.key(e);
+      int64_t j = i;
+      for (; j > 0 && lay.key(data[j - 1]) > k; --j) data[j] = data[j - 1];
+      data[j] = e;
+    }
+    return;
+  }
+  const int64_t buckets = int64_t(1) << digit_bits;
+  const uint64_t mask = static_cast<uint64_t>(buckets - 1);
+  std::fill(hist, hist + passes * buckets, 0u);
+  for (int64_t i = 0; i < n; ++i) {
+    for (int p = 0; p < passes; ++p) ++hist[p * buckets + (lay.key_bits_from(data[i], p * digit_bits) & mask)];
+  }
+  // LSD passes ping-pong data <-> tmp, skipping digits that are constant over the bucket (often the
+  // case just below the top bits); an odd number of real passes ends with a copy back.
+  Elem* cur = data;
+  Elem* other = tmp;
+  for (int p = 0; p < passes; ++p) {
+    uint32_t* h = hist + p * buckets;
+    const int shift = p * digit_bits;
+    if (h[lay.key_bits_from(cur[0], shift) & mask] == n) continue;
+    uint32_t running = 0;
+    for (int64_t d = 0; d < buckets; ++d) {
+      const uint32_t c = h[d];
+      h[d] = running;
+      running += c;
+    }
+    for (int64_t i = 0; i < n; ++i) {
+      const Elem e = cur[i];
+      other[h[lay.key_bits_from(e, shift) & mask]++] = e;
+    }
+    std::swap(cur, other);
+  }
+  if (cur != data) std::copy(cur, cur + n, data);
+}
+
+template <typename L>
+// Passes 2-5. `elems` may alias `fixed_keys` (pass 2 is element-wise); the sorted points end up in
+// `sorted`, so point2voxel (written in pass 5 in point order) may alias `fixed_keys`/`elems`.
+void sort_and_emit(const L& lay, const DenseKey& dk, int64_t n, int64_t num_chunks, const uint64_t* fixed_keys,
+                   typename L::Elem* elems, typename L::Elem* sorted, int64_t* p2v_ptr, at::Tensor& coords,
+                   at::Tensor& counts, const at::TensorOptions& long_opts, const at::TensorOptions& int_opts) {
+  using Elem = typename L::Elem;
+  // MSD split: ~1k points per bucket on average, so each bucket's inner sort stays in L1/L2.
+  const int top_bits = std::min(dk.bits, std::clamp(bit_width(static_cast<uint64_t>(n)) - 10, 0, 12));
+  const int inner_bits = dk.bits - top_bits;
+  const int passes = (inner_bits + kMaxInnerDigitBits - 1) / kMaxInnerDigitBits;
+  const int digit_bits = passes == 0 ? 0 : (inner_bits + passes - 1) / passes;
+  const int64_t num_buckets = int64_t(1) << top_bits;
+
+  // Pass 2: dense key (fields minus their minimum, packed) + per-chunk histogram of the top bits.
+  const uint64_t field_min = static_cast<uint64_t>(
+      pack_key(dk.min[0], dk.min[1], dk.min[2], dk.min[3]));  // every field >= its min: no borrows
+  std::vector<int64_t> offset(num_chunks * num_buckets, 0);
+  for_each_chunk(n, num_chunks, [&](int64_t c, int64_t begin, int64_t end) {
+    int64_t* h = offset.data() + c * num_buckets;
+    for (int64_t i = begin; i < end; ++i) {
+      const uint64_t f = fixed_keys[i] - field_min;
+      const uint64_t key = (f >> 48) << dk.shift[0] | ((f >> 32) & 0xFFFF) << dk.shift[1] |
+                           ((f >> 16) & 0xFFFF) << dk.shift[2] | (f & 0xFFFF);
+      elems[i] = lay.make(key, static_cast<uint64_t>(i));
+      ++h[key >> inner_bits];
+    }
+  });
+  // Bucket start positions; chunk c's rows of bucket d follow chunk c-1's (a stable partition).
+  std::vector<int64_t> bucket_begin(num_buckets + 1, 0);
+  {
+    int64_t running = 0;
+    for (int64_t d = 0; d < num_buckets; ++d) {
+      bucket_begin[d] = running;
+      for (int64_t c = 0; c < num_chunks; ++c) {
+        const int64_t count = offset[c * num_buckets + d];
+        offset[c * num_buckets + d] = running;
+        running += count;
+      }
+    }
+    bucket_begin[num_buckets] = running;
+  }
+  // Pass 3: partition by the top bits into `sorted`.
+  for_each_chunk(n, num_chunks, [&](int64_t c, int64_t begin, int64_t end) {
+    int64_t* o = offset.data() + c * num_buckets;
+    for (int64_t i = begin; i < end; ++i) {
+      const Elem e = elems[i];
+      sorted[o[lay.key(e) >> inner_bits]++] = e;
+    }
+  });
+
+  // Buckets are handed to threads in contiguous runs of about equal point counts (LiDAR density
+  // is very uneven, so equal bucket counts would not balance).
+  const int64_t tasks = std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads() * 4, n / 8192));
+  std::vector<int64_t> task_begin(tasks + 1, num_buckets);
+  for (int64_t t = 0, d = 0; t < tasks; ++t) {
+    while (d < num_buckets && bucket_begin[d] < n * t / tasks) ++d;
+    task_begin[t] = d;
+  }
+  task_begin[0] = 0;
+
+  // Pass 4: sort each bucket in place (`elems` as ping-pong space) and count its voxels.
+  std::vector<int64_t> bucket_voxels(num_buckets + 1, 0);
+  at::parallel_for(0, tasks, 1, [&](int64_t tb, int64_t te) {
+    std::vector<uint32_t> hist(static_cast<size_t>(std::max(passes, 1)) << digit_bits);
+    for (int64_t d = task_begin[tb]; d < task_begin[te]; ++d) {
+      const int64_t b = bucket_begin[d], e = bucket_begin[d + 1];
+      if (b == e) continue;
+      sort_bucket(lay, sorted + b, elems + b, e - b, passes, digit_bits, hist.data());
+      int64_t heads = 1;
+      for (int64_t i = b + 1; i < e; ++i) heads += lay.key(sorted[i]) != lay.key(sorted[i - 1]);
+      bucket_voxels[d + 1] = heads;
+    }
+  });
+  for (int64_t d = 0; d < num_buckets; ++d) bucket_voxels[d + 1] += bucket_voxels[d];
+  const int64_t m = bucket_voxels[num_buckets];
+
+  // Pass 5: outputs. Buckets never share a key, so voxel ids are bucket offsets + local ranks.
+  coords = at::empty({m, 4}, int_opts);
+  counts = at::empty({m}, long_opts);
+  int32_t* coords_ptr = coords.data_ptr<int32_t>();
+  int64_t* counts_ptr = counts.data_ptr<int64_t>();
+  uint64_t field_mask[4];
+  for (int f = 0; f < 4; ++f) field_mask[f] = (uint64_t(1) << dk.width[f]) - 1;
+  at::parallel_for(0, tasks, 1, [&](int64_t tb, int64_t te) {
+    const int64_t first = bucket_begin[task_begin[tb]], last = bucket_begin[task_begin[te]];
+    int64_t vid = bucket_voxels[task_begin[tb]] - 1;
+    int64_t run_start = first;
+    uint64_t prev = 0;
+    for (int64_t i = first; i < last; ++i) {
+      const Elem e = sorted[i];
+      const uint64_t key = lay.key(e);
+      if (i == first || key != prev) {
+        if (i != first) counts_ptr[vid] = i - run_start;
+        ++vid;
+        run_start = i;
+        prev = key;
+        int32_t* c = coords_ptr + 4 * vid;
+        for (int f = 0; f < 4; ++f) c[f] = static_cast<int32_t>(((key >> dk.shift[f]) & field_mask[f]) + dk.min[f]);
+      }
+      p2v_ptr[lay.index(e)] = vid;
+    }
+    if (last > first) counts_ptr[vid] = last - run_start;
+  });
 }
 
 template <typename scalar_t>
@@ -54,159 +362,63 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> voxelize_cpu_impl(const at::Tenso
   const int64_t num_samples = shared_size ? kBatchMaxSamples : voxel_size.size(0);
   const auto vs = voxel_size.to(at::kDouble).contiguous();
   const double* vs_ptr = vs.data_ptr<double>();
-  const auto pts = points.accessor<scalar_t, 2>();
-  const auto bat = batch.accessor<int64_t, 1>();
+  const auto long_opts = points.options().dtype(at::kLong);
+  const auto int_opts = points.options().dtype(at::kInt);
 
-  // Pass 1: integer voxel index of every point, with the first offending point per error kind.
-  std::unique_ptr<int32_t[]> cell(new int32_t[3 * n]);
-  std::unique_ptr<int64_t[]> sample(new int64_t[n]);
-  std::atomic<int64_t> first_nonfinite{n}, first_overflow{n}, first_bad_batch{n};
-  const int64_t num_chunks = pick_num_chunks(n);
-  std::vector<int64_t> lo(num_chunks * 4, INT64_MAX), hi(num_chunks * 4, INT64_MIN);
-  for_each_chunk(n, num_chunks, [&](int64_t c, int64_t begin, int64_t end) {
-    int64_t* clo = lo.data() + 4 * c;
-    int64_t* chi = hi.data() + 4 * c;
-    for (int64_t i = begin; i < end; ++i) {
-      const int64_t b = bat[i];
-      if (b < 0 || b >= num_samples) {
-        atomic_min(first_bad_batch, i);
-        continue;
-      }
-      sample[i] = b;
-      clo[0] = std::min(clo[0], b);
-      chi[0] = std::max(chi[0], b);
-      const double* row_size = vs_ptr + 3 * (shared_size ? 0 : b);
-      for (int d = 0; d < 3; ++d) {
-        const double p = static_cast<double>(pts[i][d]);
-        // Division (not a reciprocal multiply) so the index equals floor(p / size) exactly. The one
-        // range test also rejects NaN/inf; which of the two it was is sorted out off the hot path.
-        const double q = p / row_size[d];
-        if (!(q >= static_cast<double>(kCoordMin) && q < static_cast<double>(kCoordMax + 1))) {
-          atomic_min(std::isfinite(p) ? first_overflow : first_nonfinite, i);
-          break;
-        }
-        int64_t iv = static_cast<int64_t>(q);  // truncation, then fix up negatives: floor without libm
-        iv -= static_cast<double>(iv) > q;
-        cell[3 * i + d] = static_cast<int32_t>(iv);
-        clo[d + 1] = std::min(clo[d + 1], iv);
-        chi[d + 1] = std::max(chi[d + 1], iv);
-      }
-    }
-  });
-  constexpr const char* op = "m3net.voxelize";
-  if (const int64_t i = first_bad_batch.load(); i < n) {
-    TORCH_CHECK_VALUE(false, op, ": point ", i, " has batch index ", bat[i],
-                      (shared_size ? " (valid: 0.." : " but voxel_size has one row per sample (valid: 0.."),
-                      num_samples - 1, ")");
-  }
-  if (const int64_t i = first_nonfinite.load(); i < n) {
-    TORCH_CHECK_VALUE(false, op, ": point ", i, " has a non-finite coordinate (",
-                      static_cast<double>(pts[i][0]), ", ", static_cast<double>(pts[i][1]), ", ",
-                      static_cast<double>(pts[i][2]), "); drop NaN/inf points before voxelizing");
-  }
-  if (const int64_t i = first_overflow.load(); i < n) {
-    const int64_t b = shared_size ? 0 : bat[i];
-    TORCH_CHECK_VALUE(false, op, ": point ", i, " at (", static_cast<double>(pts[i][0]), ", ",
-                      static_cast<double>(pts[i][1]), ", ", static_cast<double>(pts[i][2]),
-                      ") with voxel size (", vs_ptr[3 * b], ", ", vs_ptr[3 * b + 1], ", ",
-                      vs_ptr[3 * b + 2], ") falls outside the voxel index range [", kCoordMin, ", ",
-                      kCoordMax, "] per axis; crop the scan or use a larger voxel size");
-  }
-
-  // Pass 2: a dense mixed-radix key per point -- the same (b, x, y, z) order in as few bits as
-  // the scan's extent needs -- and, per chunk, a histogram of the key's top digit.
-  int64_t mn[4], range[4];
-  for (int d = 0; d < 4; ++d) {
-    int64_t l = INT64_MAX, h = INT64_MIN;
-    for (int64_t c = 0; c < num_chunks; ++c) {
-      l = std::min(l, lo[4 * c + d]);
-      h = std::max(h, hi[4 * c + d]);
-    }
-    mn[d] = l;
-    range[d] = h - l + 1;
-  }
-  const uint64_t total = static_cast<uint64_t>(range[0]) * range[1] * range[2] * range[3];
-  int bits = 0;
-  while (bits < 64 && (uint64_t(1) << bits) < total) ++bits;
-  constexpr int kTopBits = 12;
-  constexpr int64_t kBuckets = int64_t(1) << kTopBits;
-  const int shift = std::max(0, bits - kTopBits);
-  std::unique_ptr<uint64_t[]> keys(new uint64_t[n]);
-  std::vector<int64_t> offset(num_chunks * kBuckets, 0);
-  for_each_chunk(n, num_chunks, [&](int64_t c, int64_t begin, int64_t end) {
-    int64_t* h = offset.data() + c * kBuckets;
-    for (int64_t i = begin; i < end; ++i) {
-      uint64_t k = static_cast<uint64_t>(sample[i] - mn[0]);
-      for (int d = 0; d < 3; ++d) k = k * range[d + 1] + static_cast<uint64_t>(cell[3 * i + d] - mn[d + 1]);
-      keys[i] = k;
-      ++h[k >> shift];
-    }
-  });
-  // Bucket start positions; chunk c's rows of bucket d follow chunk c-1's (a stable partition).
-  std::vector<int64_t> bucket_begin(kBuckets + 1, 0);
-  {
-    int64_t running = 0;
-    for (int64_t d = 0; d < kBuckets; ++d) {
-      bucket_begin[d] = running;
-      for (int64_t c = 0; c < num_chunks; ++c) {
-        const int64_t count = offset[c * kBuckets + d];
-        offset[c * kBuckets + d] = running;
-        running += count;
-      }
-    }
-    bucket_begin[kBuckets] = running;
-  }
-
-  // Pass 3: partition by top digit, then sort each (small, cache-resident) bucket on its own.
-  struct KeyIndex {
-    uint64_t key;
-    uint32_t index;
-  };
-  std::unique_ptr<KeyIndex[]> sorted(new KeyIndex[n]);
-  for_each_chunk(n, num_chunks, [&](int64_t c, int64_t begin, int64_t end) {
-    int64_t* o = offset.data() + c * kBuckets;
-    for (int64_t i = begin; i < end; ++i) sorted[o[keys[i] >> shift]++] = {keys[i], static_cast<uint32_t>(i)};
-  });
-  // Ties (points of one voxel) may land in any order: every output below is order-independent
-  // within a voxel, so the result stays deterministic.
-  std::vector<int64_t> bucket_voxels(kBuckets + 1, 0);
-  at::parallel_for(0, kBuckets, 64, [&](int64_t db, int64_t de) {
-    for (int64_t d = db; d < de; ++d) {
-      KeyIndex* b = sorted.get() + bucket_begin[d];
-      KeyIndex* e = sorted.get() + bucket_begin[d + 1];
-      std::sort(b, e, [](const KeyIndex& x, const KeyIndex& y) { return x.key < y.key; });
-      int64_t heads = 0;
-      for (KeyIndex* it = b; it < e; ++it) heads += (it == b || it->key != (it - 1)->key);
-      bucket_voxels[d + 1] = heads;
-    }
-  });
-  for (int64_t d = 0; d < kBuckets; ++d) bucket_voxels[d + 1] += bucket_voxels[d];
-  const int64_t m = bucket_voxels[kBuckets];
-
-  // Pass 4: outputs. Voxel ids count distinct keys before a row (buckets never share a key).
-  auto coords = at::empty({m, 4}, points.options().dtype(at::kInt));
-  auto point2voxel = at::empty({n}, points.options().dtype(at::kLong));
-  auto counts = at::empty({m}, points.options().dtype(at::kLong));
-  int32_t* coords_ptr = coords.data_ptr<int32_t>();
+  // point2voxel's buffer holds the keys (and is the sort's ping-pong space) until pass 5 writes it,
+  // so the whole op needs one extra uint64 per point (packed layout).
+  auto point2voxel = at::empty({n}, long_opts);
   int64_t* p2v_ptr = point2voxel.data_ptr<int64_t>();
-  int64_t* counts_ptr = counts.data_ptr<int64_t>();
-  at::parallel_for(0, kBuckets, 64, [&](int64_t db, int64_t de) {
-    for (int64_t d = db; d < de; ++d) {
-      int64_t vid = bucket_voxels[d] - 1;
-      const int64_t b = bucket_begin[d], e = bucket_begin[d + 1];
-      for (int64_t i = b; i < e; ++i) {
-        const uint32_t p = sorted[i].index;
-        if (i == b || sorted[i].key != sorted[i - 1].key) {
-          ++vid;
-          coords_ptr[4 * vid] = static_cast<int32_t>(sample[p]);
-          for (int d3 = 0; d3 < 3; ++d3) coords_ptr[4 * vid + 1 + d3] = cell[3 * p + d3];
-          counts_ptr[vid] = 0;
-        }
-        ++counts_ptr[vid];
-        p2v_ptr[p] = vid;
-      }
+  const int64_t num_chunks = pick_num_chunks(n);
+  const scalar_t* pts = points.data_ptr<scalar_t>();
+  const int64_t* bat = batch.data_ptr<int64_t>();
+  std::vector<Extent> extents(num_chunks);
+  uint64_t* fixed_keys = reinterpret_cast<uint64_t*>(p2v_ptr);
+  for_each_chunk(n, num_chunks, [&](int64_t c, int64_t begin, int64_t end) {
+    if (shared_size) {
+      voxel_keys_pass<scalar_t, true>(pts, points.stride(0), points.stride(1), bat, batch.stride(0), vs_ptr,
+                                      num_samples, begin, end, fixed_keys, extents[c]);
+    } else {
+      voxel_keys_pass<scalar_t, false>(pts, points.stride(0), points.stride(1), bat, batch.stride(0), vs_ptr,
+                                       num_samples, begin, end, fixed_keys, extents[c]);
     }
   });
+  Extent ext;
+  for (const Extent& e : extents) {
+    ext.bad |= e.bad;
+    ext.b_lo = std::min(ext.b_lo, e.b_lo), ext.b_hi = std::max(ext.b_hi, e.b_hi);
+    for (int d = 0; d < 3; ++d) {
+      ext.q_lo[d] = std::min(ext.q_lo[d], e.q_lo[d]);
+      ext.q_hi[d] = std::max(ext.q_hi[d], e.q_hi[d]);
+    }
+  }
+  if (ext.bad) report_voxelize_error<scalar_t>(points, batch, vs_ptr, shared_size, num_samples);
+
+  DenseKey dk;
+  dk.min[0] = ext.b_lo;
+  int64_t hi[4] = {ext.b_hi, 0, 0, 0};
+  for (int d = 0; d < 3; ++d) {
+    dk.min[d + 1] = floor_to_int(ext.q_lo[d]);
+    hi[d + 1] = floor_to_int(ext.q_hi[d]);
+  }
+  dk.bits = 0;
+  for (int f = 3; f >= 0; --f) {
+    dk.width[f] = bit_width(static_cast<uint64_t>(hi[f] - dk.min[f]));
+    dk.shift[f] = dk.bits;
+    dk.bits += dk.width[f];
+  }
+  const int index_bits = bit_width(static_cast<uint64_t>(n - 1));
+  at::Tensor coords, counts;
+  std::unique_ptr<uint64_t[]> buffer(dk.bits + index_bits <= 64 ? new uint64_t[n] : nullptr);
+  if (dk.bits + index_bits <= 64) {
+    sort_and_emit(PackedLayout{index_bits}, dk, n, num_chunks, fixed_keys, fixed_keys, buffer.get(), p2v_ptr,
+                  coords, counts, long_opts, int_opts);
+  } else {
+    using Elem = PairLayout::Elem;
+    std::unique_ptr<Elem[]> elems(new Elem[n]), sorted(new Elem[n]);
+    sort_and_emit(PairLayout{}, dk, n, num_chunks, fixed_keys, elems.get(), sorted.get(), p2v_ptr, coords, counts,
+                  long_opts, int_opts);
+  }
   return {coords, point2voxel, counts};
 }
 

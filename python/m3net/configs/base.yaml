@@ -108,7 +108,7 @@ train:
   log_interval: 10         # iterations between log lines / TensorBoard points
   checkpoint_interval: 1   # epochs between checkpoints (last.pt is refreshed every time)
   checkpoint_every_iters: null   # also checkpoint every K iterations (resume mid-epoch)
-  eval_interval: 1         # epochs between validations; 0 = only at the end
+  eval_interval: 5         # epochs between validations (and always at the end); 0 = only at the end
   keep_checkpoints: 2      # epoch_*.pt files to keep (last.pt and best.pt always kept)
 
 eval:

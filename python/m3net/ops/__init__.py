@@ -1,4 +1,5 @@
 """Typed wrappers around the m3net custom ops (torch.ops.m3net.*)."""
+from . import sparse_conv  # noqa: F401  -- registers fake kernels / autograd of the sparse-conv ops
 from .projection import PointPixelPairs, project_points, sample_image_features
 from .voxel import (
     HashTable,

@@ -10,8 +10,9 @@ Conventions (identical on CPU and CUDA):
 - a stride-1 kernel centred on voxel ``o`` reads voxel ``o + dilation * (d - kernel_size // 2)``;
 - under autocast the op runs in the autocast dtype (fp16/bf16 GEMMs, fp32 accumulation of the
   scatter); otherwise features and weight are promoted to a common dtype;
-- ``deterministic=True`` scatters slot by slot without atomics (bitwise reproducible); ``False``
-  lets CUDA scatter all slots in one atomic launch. The CPU backend is always deterministic.
+- ``deterministic=True`` (the default) sums each output row's products in registers in a fixed
+  order and writes it once (bitwise reproducible, no atomics); ``False`` lets CUDA scatter them
+  with float atomics instead. The CPU backend is always deterministic.
 """
 from __future__ import annotations
 
@@ -49,7 +50,7 @@ def _compute_dtype(feats: Tensor, weight: Tensor) -> torch.dtype:
     return torch.promote_types(feats.dtype, weight.dtype)
 
 
-def sparse_conv(feats: Tensor, weight: Tensor, kernel_map: "KernelMap", deterministic: bool = False) -> Tensor:
+def sparse_conv(feats: Tensor, weight: Tensor, kernel_map: "KernelMap", deterministic: bool = True) -> Tensor:
     """Apply a sparse convolution: ``out[o] = sum_(i -> o, k) feats[i] @ weight[k]``.
 
     Args:
@@ -57,7 +58,8 @@ def sparse_conv(feats: Tensor, weight: Tensor, kernel_map: "KernelMap", determin
         weight: ``[K, Cin, Cout]`` (K = kernel volume), see the module docstring for the order.
         kernel_map: the pairs, from :mod:`m3net.sparse.kernel_map` (``.transposed()`` for the
             transposed convolution).
-        deterministic: scatter without atomics (bitwise reproducible on CUDA).
+        deterministic: reduce without atomics (bitwise reproducible on CUDA); ``False`` uses
+            CUDA float atomics.
 
     Returns:
         ``[kernel_map.num_out, Cout]``. Differentiable in ``feats`` and ``weight``.
@@ -69,6 +71,10 @@ def sparse_conv(feats: Tensor, weight: Tensor, kernel_map: "KernelMap", determin
         weight.to(dtype),
         m.in_idx,
         m.out_idx,
+        m.in_ptr,
+        m.in_pos,
+        m.out_ptr,
+        m.out_pos,
         m.slot_kernel,
         list(m.group_slots),
         list(m.group_rows),
@@ -79,15 +85,15 @@ def sparse_conv(feats: Tensor, weight: Tensor, kernel_map: "KernelMap", determin
 
 
 @torch.library.register_fake("m3net::sparse_conv")
-def _sparse_conv_fake(feats, weight, in_idx, out_idx, slot_kernel, group_slots, group_rows, num_out,
-                      identity_offset, deterministic):
+def _sparse_conv_fake(feats, weight, in_idx, out_idx, in_ptr, in_pos, out_ptr, out_pos, slot_kernel, group_slots,
+                      group_rows, num_out, identity_offset, deterministic):
     torch._check(weight.shape[1] == feats.shape[1], lambda: "m3net.sparse_conv: weight/feats channel mismatch")
     return feats.new_empty((num_out, weight.shape[2]))
 
 
 @torch.library.register_fake("m3net::_sparse_conv_backward")
-def _sparse_conv_backward_fake(grad_out, feats, weight, in_idx, out_idx, slot_kernel, group_slots, group_rows,
-                               identity_offset, deterministic, output_mask):
+def _sparse_conv_backward_fake(grad_out, feats, weight, in_idx, out_idx, in_ptr, in_pos, out_ptr, out_pos,
+                               slot_kernel, group_slots, group_rows, identity_offset, deterministic, output_mask):
     grad_feats = feats.new_empty(feats.shape) if output_mask[0] else feats.new_empty((0,))
     grad_weight = weight.new_empty(weight.shape) if output_mask[1] else weight.new_empty((0,))
     return grad_feats, grad_weight
@@ -102,24 +108,24 @@ def layer_kind(kernel_volume: int, identity_offset: int, num_in: int, num_out: i
 
 
 def _sparse_conv_setup(ctx, inputs, output):
-    feats, weight, in_idx, out_idx, slot_kernel, group_slots, group_rows, num_out, identity_offset, det = inputs
+    feats, weight, *pairs, group_slots, group_rows, num_out, identity_offset, det = inputs
     ctx.layout = (group_slots, group_rows, identity_offset, det)
     ctx.kind = layer_kind(weight.shape[0], identity_offset, feats.shape[0], num_out)
-    ctx.save_for_backward(feats, weight, in_idx, out_idx, slot_kernel)
+    ctx.save_for_backward(feats, weight, *pairs)
 
 
 def _sparse_conv_backward(ctx, grad_out):
-    feats, weight, in_idx, out_idx, slot_kernel = ctx.saved_tensors
+    feats, weight, *pairs = ctx.saved_tensors
     group_slots, group_rows, identity_offset, det = ctx.layout
     mask = [ctx.needs_input_grad[0], ctx.needs_input_grad[1]]
     with torch.profiler.record_function(f"m3net::layer/{ctx.kind}"):
         grad_feats, grad_weight = torch.ops.m3net._sparse_conv_backward.default(
-            grad_out, feats, weight, in_idx, out_idx, slot_kernel, group_slots, group_rows, identity_offset, det, mask
+            grad_out, feats, weight, *pairs, group_slots, group_rows, identity_offset, det, mask
         )
     return (
         grad_feats if mask[0] else None,
         grad_weight if mask[1] else None,
-        None, None, None, None, None, None, None, None,
+        *([None] * 12),
     )
 
 

@@ -19,10 +19,14 @@ __all__ = ["SparseConv3d", "SparseInverseConv3d", "SubMConv3d"]
 
 
 class _SparseConvBase(nn.Module):
-    """Weight, optional bias and the shared apply step of the three convolution kinds."""
+    """Weight, optional bias and the shared apply step of the three convolution kinds.
+
+    ``deterministic=False`` lets CUDA sum the products with float atomics instead of the
+    (default, bitwise reproducible) output-stationary reduction.
+    """
 
     def __init__(self, in_channels: int, out_channels: int, kernel_size: int, bias: bool,
-                 deterministic: bool | None) -> None:
+                 deterministic: bool) -> None:
         super().__init__()
         self.in_channels, self.out_channels, self.kernel_size = in_channels, out_channels, kernel_size
         self.deterministic = deterministic
@@ -39,10 +43,9 @@ class _SparseConvBase(nn.Module):
             nn.init.uniform_(self.bias, -bound, bound)
 
     def _apply_map(self, feats: Tensor, kernel_map: KernelMap, backend) -> Tensor:
-        deterministic = torch.are_deterministic_algorithms_enabled() if self.deterministic is None else self.deterministic
         name = f"m3net::layer/{type(self).__name__}(k{self.kernel_size})"
         with torch.profiler.record_function(name):
-            out = backend.conv(feats, self.weight, kernel_map, deterministic)
+            out = backend.conv(feats, self.weight, kernel_map, self.deterministic)
         if self.bias is not None:
             out = out + self.bias.to(out.dtype)
         return out
@@ -63,7 +66,7 @@ class SubMConv3d(_SparseConvBase):
     """
 
     def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 3, dilation: int = 1,
-                 bias: bool = False, deterministic: bool | None = None) -> None:
+                 bias: bool = False, deterministic: bool = True) -> None:
         if kernel_size % 2 != 1:
             raise ValueError(f"SubMConv3d needs an odd kernel_size, got {kernel_size}")
         self.dilation = dilation
@@ -89,7 +92,7 @@ class SparseConv3d(_SparseConvBase):
     """
 
     def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 2, stride: int = 2,
-                 bias: bool = False, deterministic: bool | None = None) -> None:
+                 bias: bool = False, deterministic: bool = True) -> None:
         if kernel_size != stride or stride < 2:
             raise ValueError(
                 f"SparseConv3d supports kernel_size == stride >= 2 (got kernel_size={kernel_size}, stride={stride}); "
@@ -116,7 +119,7 @@ class SparseInverseConv3d(_SparseConvBase):
     """
 
     def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 2, bias: bool = False,
-                 deterministic: bool | None = None) -> None:
+                 deterministic: bool = True) -> None:
         if kernel_size < 2:
             raise ValueError(f"SparseInverseConv3d needs kernel_size >= 2, got {kernel_size}")
         super().__init__(in_channels, out_channels, kernel_size, bias, deterministic)

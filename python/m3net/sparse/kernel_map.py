@@ -45,6 +45,8 @@ class KernelMap:
 
     Attributes:
         in_idx, out_idx: int32 ``[Q]`` pair rows in padded slots (-1 = padding).
+        in_ptr, in_pos / out_ptr, out_pos: CSR lists of the pair rows of each input / output
+            row (int64 ``[num + 1]``, int32 ``[P]``, fixed order) for the atomic-free reductions.
         slot_kernel: int64 ``[S]`` (on the device) weight index of each slot;
             ``slot_kernels`` is the same on the host.
         group_slots, group_rows: slots per group and rows per slot of each group.
@@ -56,6 +58,10 @@ class KernelMap:
 
     in_idx: Tensor
     out_idx: Tensor
+    in_ptr: Tensor
+    in_pos: Tensor
+    out_ptr: Tensor
+    out_pos: Tensor
     slot_kernel: Tensor
     slot_kernels: tuple[int, ...]
     group_slots: tuple[int, ...]
@@ -69,7 +75,8 @@ class KernelMap:
     def transposed(self) -> "KernelMap":
         """The same pairs read backwards (output -> input): the transposed convolution's map."""
         return dataclasses.replace(
-            self, in_idx=self.out_idx, out_idx=self.in_idx, num_in=self.num_out, num_out=self.num_in
+            self, in_idx=self.out_idx, out_idx=self.in_idx, in_ptr=self.out_ptr, in_pos=self.out_pos,
+            out_ptr=self.in_ptr, out_pos=self.in_pos, num_in=self.num_out, num_out=self.num_in,
         )
 
     @property
@@ -174,6 +181,7 @@ def pack_pairs(
         offset_start[k] = offset_start[k - 1] + counts[k - 1]
     in_idx = torch.full((row,), -1, dtype=torch.int32, device=device)
     out_idx = torch.full((row,), -1, dtype=torch.int32, device=device)
+    position = torch.empty(0, dtype=torch.long, device=device)
     if kernel_index.numel() > 0:
         kernel_index = kernel_index.long()
         to_device = lambda values: torch.tensor(values, dtype=torch.long, device=device)  # noqa: E731
@@ -181,9 +189,15 @@ def pack_pairs(
         position = to_device(slot_start)[kernel_index] + rank
         in_idx[position] = in_rows.to(torch.int32)
         out_idx[position] = out_rows.to(torch.int32)
+    in_ptr, in_pos = _csr(in_rows, position, num_in)
+    out_ptr, out_pos = _csr(out_rows, position, num_out)
     return KernelMap(
         in_idx=in_idx,
         out_idx=out_idx,
+        in_ptr=in_ptr,
+        in_pos=in_pos,
+        out_ptr=out_ptr,
+        out_pos=out_pos,
         slot_kernel=torch.tensor(slot_kernels, dtype=torch.long, device=device),
         slot_kernels=tuple(slot_kernels),
         group_slots=tuple(group_slots),
@@ -194,6 +208,17 @@ def pack_pairs(
         identity_offset=identity_offset,
         pair_counts=tuple(int(c) for c in counts),
     )
+
+
+def _csr(target_rows: Tensor, position: Tensor, num_rows: int) -> tuple[Tensor, Tensor]:
+    """Pair rows grouped by target row: ``(ptr int64 [num_rows + 1], pos int32 [P])``; a stable
+    sort keeps each row's pairs in kernel-offset order, so reductions sum in a fixed order."""
+    target_rows = target_rows.long()
+    order = torch.sort(target_rows, stable=True).indices
+    ptr = torch.zeros(num_rows + 1, dtype=torch.long, device=position.device)
+    if target_rows.numel() > 0:
+        ptr[1:] = torch.cumsum(torch.bincount(target_rows, minlength=num_rows), 0)
+    return ptr, position[order].to(torch.int32)
 
 
 def identity_map(num_rows: int, device: torch.device) -> KernelMap:

@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import shutil
 import statistics
 import tempfile
 import time
@@ -100,6 +101,7 @@ def main() -> None:
         "data_loading_scans_per_s": len(batches) * args.batch_size / load_seconds,
         "peak_gpu_mem_gib": peak_mem,
     }
+    shutil.rmtree(workdir, ignore_errors=True)  # the throw-away run folder (config, checkpoints)
     print(f"device: {result['device']}  torch {result['torch']}")
     if args.out:
         Path(args.out).write_text(json.dumps(result, indent=2))

@@ -298,3 +298,30 @@ def test_tensorboard_missing_only_warns(monkeypatch, tmp_path):
         hook.before_train(SimpleNamespace(is_main=True, run_dir=tmp_path, global_step=0))
     assert hook.writer is None
     hook.after_iter(SimpleNamespace(global_step=10), {"loss": 1.0})  # no writer: a no-op
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+def test_two_iteration_training_on_cuda_with_amp(tiny_overrides, tmp_path):
+    cfg = load_config("quickstart", tiny_overrides + [f"experiment.output_dir={tmp_path}", "experiment.device=cuda", "train.amp=true"])
+    trainer = Trainer(cfg)
+    assert trainer.amp and trainer.scaler.is_enabled()
+    final = trainer.train()
+    assert trainer.global_step == 2 and all(p.is_cuda for p in trainer.model.parameters())
+    assert set(final["datasets"]) == {"semantickitti", "nuscenes", "waymo"}
+    ckpt = torch.load(trainer.run_dir / "checkpoints" / "last.pt", weights_only=False)
+    assert ckpt["scaler"]["scale"] > 0  # the AMP scaler state is checkpointed
+    resumed = Trainer(cfg, resume=trainer.run_dir / "checkpoints" / "last.pt")
+    assert resumed.scaler.get_scale() == trainer.scaler.get_scale()
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+def test_decoupled_bn_cuda_matches_cpu_and_handles_fp16():
+    feats, domain = _mixed_features(3)
+    cpu = DecoupledBatchNorm(5, num_domains=2)
+    gpu = DecoupledBatchNorm(5, num_domains=2).cuda()
+    out_cpu = cpu.normalize(feats.float(), domain)
+    out_gpu = gpu.normalize(feats.float().cuda(), domain.cuda())
+    assert torch.allclose(out_cpu, out_gpu.cpu(), atol=1e-5)
+    assert torch.allclose(cpu.running_var, gpu.running_var.cpu(), atol=1e-6)
+    half = gpu.normalize(feats.half().cuda(), domain.cuda())
+    assert half.dtype == torch.float16 and torch.isfinite(half).all()

@@ -227,7 +227,7 @@ def test_gather_rows(device):
         out = ops.unpool_to_points(voxel_feats, index)
         torch.testing.assert_close(out, reference.gather_rows_reference(voxel_feats, index))
         torch.library.opcheck(torch.ops.m3net.gather_rows.default, (voxel_feats, index))
-        if voxel_feats.numel() <= 2000:
+        if voxel_feats.numel() + index.numel() * src.shape[1] <= 4000:  # gradcheck cost ~ inputs x outputs
             torch.autograd.gradcheck(lambda v: ops.gather_rows(v, index), (voxel_feats.requires_grad_(),))
 
 

@@ -46,9 +46,12 @@ if [ "${TESTS:-tests}" != "none" ]; then
   log "pytest rc=$? :: $(tail -n 1 "$OUT/pytest.log")"
   grep -E "^(FAILED|ERROR)" "$OUT/pytest.log" | head -20
 fi
-for bench in ${BENCHES:-}; do
+# Each BENCHES entry is script.py[@arg@arg...], e.g. benchmarks/bench_minkunet.py@--cpu-iters@0
+for entry in ${BENCHES:-}; do
+  IFS=@ read -r -a parts <<<"$entry"
+  bench=${parts[0]}
   name=$(basename "$bench" .py)
-  python3 "$bench" --out "$OUT/$name.json" >"$OUT/$name.log" 2>&1
+  python3 "$bench" "${parts[@]:1}" --out "$OUT/$name.json" >"$OUT/$name.log" 2>&1
   log "$name rc=$?"
   tail -n 12 "$OUT/$name.log"
 done

@@ -197,16 +197,80 @@ struct DenseKey {
   int bits;
 };
 
-constexpr int kMaxInnerDigitBits = 10;  // inner LSD histograms: 1024 counters, L1-resident
-constexpr int64_t kInsertionSortMax = 48;
+constexpr int kMaxDigitBits = 12;        // LSD histograms of <= 4096 counters stay in L1
+constexpr int64_t kInsertionSortMax = 32;
 
-// Sort data[0, n) by key bits [0, passes * digit_bits) in place (all higher key bits are equal
-// within a bucket); `tmp` is scratch of n elements. Stable.
+struct DigitPlan {
+  int digits = 0, digit_bits = 0;
+};
+
+// LSD digits for `bits` key bits over n elements: wide digits (few passes) for big inputs,
+// narrower ones for small buckets so clearing and scanning histograms never dominates.
+DigitPlan plan_digits(int bits, int64_t n) {
+  DigitPlan plan;
+  if (bits == 0) return plan;
+  const int width = std::clamp(bit_width(static_cast<uint64_t>(n)) - 1, 6, kMaxDigitBits);
+  plan.digits = (bits + width - 1) / width;
+  plan.digit_bits = (bits + plan.digits - 1) / plan.digits;
+  return plan;
+}
+
+// Adds e's digits to the per-digit histograms (unrolled for the usual 1-3 digits).
+template <int kDigits, typename L>
+inline void count_digits(const L& lay, typename L::Elem e, const DigitPlan& plan, uint32_t* hist) {
+  const uint64_t mask = (uint64_t(1) << plan.digit_bits) - 1;
+  const uint64_t k = lay.key_bits_from(e, 0);
+  if constexpr (kDigits > 0) {
+    for (int p = 0; p < kDigits; ++p) ++hist[(p << plan.digit_bits) + ((k >> (p * plan.digit_bits)) & mask)];
+  } else {
+    for (int p = 0; p < plan.digits; ++p) ++hist[(p << plan.digit_bits) + ((k >> (p * plan.digit_bits)) & mask)];
+  }
+}
+
+// Calls fn(std::integral_constant<int, D>) with D = plan.digits for 1..3, else D = 0 (generic).
+template <typename F>
+void dispatch_digits(const DigitPlan& plan, const F& fn) {
+  switch (plan.digits) {
+    case 1: fn(std::integral_constant<int, 1>{}); break;
+    case 2: fn(std::integral_constant<int, 2>{}); break;
+    case 3: fn(std::integral_constant<int, 3>{}); break;
+    default: fn(std::integral_constant<int, 0>{}); break;
+  }
+}
+
+// The LSD scatter passes over counted histograms; returns the buffer holding the result (cur or
+// other). With skip_constant, a digit with a single value over all n elements costs no pass.
 template <typename L>
-void sort_bucket(const L& lay, typename L::Elem* data, typename L::Elem* tmp, int64_t n, int passes,
-                 int digit_bits, uint32_t* hist /* passes << digit_bits counters */) {
+typename L::Elem* radix_passes(const L& lay, typename L::Elem* cur, typename L::Elem* other, int64_t n,
+                               const DigitPlan& plan, uint32_t* hist, bool skip_constant) {
+  const int64_t buckets = int64_t(1) << plan.digit_bits;
+  const uint64_t mask = static_cast<uint64_t>(buckets - 1);
+  for (int p = 0; p < plan.digits; ++p) {
+    uint32_t* h = hist + (p << plan.digit_bits);
+    const int shift = p * plan.digit_bits;
+    if (skip_constant && h[lay.key_bits_from(cur[0], shift) & mask] == n) continue;
+    uint32_t running = 0;
+    for (int64_t d = 0; d < buckets; ++d) {
+      const uint32_t c = h[d];
+      h[d] = running;
+      running += c;
+    }
+    for (int64_t i = 0; i < n; ++i) {
+      const typename L::Elem e = cur[i];
+      other[h[lay.key_bits_from(e, shift) & mask]++] = e;
+    }
+    std::swap(cur, other);
+  }
+  return cur;
+}
+
+// Sort one MSD bucket data[0, n) in place by key bits [0, bits) (its higher key bits are all
+// equal); `tmp` is scratch of n elements; `hist` grows as needed. Stable.
+template <typename L>
+void sort_bucket(const L& lay, typename L::Elem* data, typename L::Elem* tmp, int64_t n, int bits,
+                 std::vector<uint32_t>& hist_buffer) {
   using Elem = typename L::Elem;
-  if (passes == 0) return;
+  if (bits == 0 || n <= 1) return;
   if (n <= kInsertionSortMax) {
     for (int64_t i = 1; i < n; ++i) {
       const Elem e = data[i];
@@ -217,33 +281,18 @@ void sort_bucket(const L& lay, typename L::Elem* data, typename L::Elem* tmp, in
     }
     return;
   }
-  const int64_t buckets = int64_t(1) << digit_bits;
-  const uint64_t mask = static_cast<uint64_t>(buckets - 1);
-  std::fill(hist, hist + passes * buckets, 0u);
-  for (int64_t i = 0; i < n; ++i) {
-    for (int p = 0; p < passes; ++p) ++hist[p * buckets + (lay.key_bits_from(data[i], p * digit_bits) & mask)];
-  }
-  // LSD passes ping-pong data <-> tmp, skipping digits that are constant over the bucket (often the
-  // case just below the top bits); an odd number of real passes ends with a copy back.
-  Elem* cur = data;
-  Elem* other = tmp;
-  for (int p = 0; p < passes; ++p) {
-    uint32_t* h = hist + p * buckets;
-    const int shift = p * digit_bits;
-    if (h[lay.key_bits_from(cur[0], shift) & mask] == n) continue;
-    uint32_t running = 0;
-    for (int64_t d = 0; d < buckets; ++d) {
-      const uint32_t c = h[d];
-      h[d] = running;
-      running += c;
-    }
-    for (int64_t i = 0; i < n; ++i) {
-      const Elem e = cur[i];
-      other[h[lay.key_bits_from(e, shift) & mask]++] = e;
-    }
-    std::swap(cur, other);
-  }
-  if (cur != data) std::copy(cur, cur + n, data);
+  const DigitPlan plan = plan_digits(bits, n);
+  const size_t hist_size = static_cast<size_t>(plan.digits) << plan.digit_bits;
+  if (hist_buffer.size() < hist_size) hist_buffer.resize(hist_size);
+  uint32_t* hist = hist_buffer.data();
+  std::fill(hist, hist + hist_size, 0u);
+  dispatch_digits(plan, [&](auto kDigits) {
+    for (int64_t i = 0; i < n; ++i) count_digits<kDigits()>(lay, data[i], plan, hist);
+  });
+  // A bucket is a slab of space, so some digits are often constant: skip those passes; an odd
+  // number of real passes ends with a (cache-resident) copy back.
+  Elem* result = radix_passes(lay, data, tmp, n, plan, hist, /*skip_constant=*/true);
+  if (result != data) std::copy(result, result + n, data);
 }
 
 template <typename L>
@@ -253,30 +302,54 @@ void sort_and_emit(const L& lay, const DenseKey& dk, int64_t n, int64_t num_chun
                    typename L::Elem* elems, typename L::Elem* sorted, int64_t* p2v_ptr, at::Tensor& coords,
                    at::Tensor& counts, const at::TensorOptions& long_opts, const at::TensorOptions& int_opts) {
   using Elem = typename L::Elem;
-  // MSD split: ~1k points per bucket on average, so each bucket's inner sort stays in L1/L2.
-  const int top_bits = std::min(dk.bits, std::clamp(bit_width(static_cast<uint64_t>(n)) - 10, 0, 12));
-  const int inner_bits = dk.bits - top_bits;
-  const int passes = (inner_bits + kMaxInnerDigitBits - 1) / kMaxInnerDigitBits;
-  const int digit_bits = passes == 0 ? 0 : (inner_bits + passes - 1) / passes;
-  const int64_t num_buckets = int64_t(1) << top_bits;
-
-  // Pass 2: dense key (fields minus their minimum, packed) + per-chunk histogram of the top bits.
   const uint64_t field_min = static_cast<uint64_t>(
       pack_key(dk.min[0], dk.min[1], dk.min[2], dk.min[3]));  // every field >= its min: no borrows
-  std::vector<int64_t> offset(num_chunks * num_buckets, 0);
-  for_each_chunk(n, num_chunks, [&](int64_t c, int64_t begin, int64_t end) {
-    int64_t* h = offset.data() + c * num_buckets;
-    for (int64_t i = begin; i < end; ++i) {
-      const uint64_t f = fixed_keys[i] - field_min;
-      const uint64_t key = (f >> 48) << dk.shift[0] | ((f >> 32) & 0xFFFF) << dk.shift[1] |
-                           ((f >> 16) & 0xFFFF) << dk.shift[2] | (f & 0xFFFF);
-      elems[i] = lay.make(key, static_cast<uint64_t>(i));
-      ++h[key >> inner_bits];
-    }
-  });
-  // Bucket start positions; chunk c's rows of bucket d follow chunk c-1's (a stable partition).
-  std::vector<int64_t> bucket_begin(num_buckets + 1, 0);
-  {
+  // Fixed-layout key -> dense key: each field minus its minimum, packed into its bit range.
+  auto dense_key = [&, s0 = dk.shift[0], s1 = dk.shift[1], s2 = dk.shift[2]](int64_t i) {
+    const uint64_t f = fixed_keys[i] - field_min;
+    return (f >> 48) << s0 | ((f >> 32) & 0xFFFF) << s1 | ((f >> 16) & 0xFFFF) << s2 | (f & 0xFFFF);
+  };
+
+  std::vector<int64_t> bucket_begin, bucket_voxels;
+  int64_t tasks = 1;
+  std::vector<int64_t> task_begin;
+  if (num_chunks == 1) {
+    // Serial: one LSD radix sort of everything. Pass 2 writes the elements and counts every digit
+    // in the same read, into whichever buffer makes the last pass land in `sorted` (no copies).
+    const DigitPlan plan = plan_digits(dk.bits, n);
+    std::vector<uint32_t> hist(static_cast<size_t>(std::max(plan.digits, 1)) << plan.digit_bits, 0u);
+    Elem* first = plan.digits % 2 == 0 ? sorted : elems;
+    dispatch_digits(plan, [&](auto kDigits) {
+      for (int64_t i = 0; i < n; ++i) {
+        const Elem e = lay.make(dense_key(i), static_cast<uint64_t>(i));
+        first[i] = e;
+        count_digits<kDigits()>(lay, e, plan, hist.data());
+      }
+    });
+    radix_passes(lay, first, first == sorted ? elems : sorted, n, plan, hist.data(), /*skip_constant=*/false);
+    int64_t heads = 1;
+    for (int64_t i = 1; i < n; ++i) heads += lay.key(sorted[i]) != lay.key(sorted[i - 1]);
+    bucket_begin = {0, n};
+    bucket_voxels = {0, heads};
+    task_begin = {0, 1};
+  } else {
+    // Parallel: a stable partition by the top bits (MSD) into enough buckets to balance the
+    // threads, then each bucket sorted on its own (LSD on the rest).
+    const int top_bits = std::min(dk.bits, bit_width(static_cast<uint64_t>(at::get_num_threads()) * 64));
+    const int inner_bits = dk.bits - top_bits;
+    const int64_t num_buckets = int64_t(1) << top_bits;
+    // Pass 2: elements in place + per-chunk histogram of the top bits.
+    std::vector<int64_t> offset(num_chunks * num_buckets, 0);
+    for_each_chunk(n, num_chunks, [&](int64_t c, int64_t begin, int64_t end) {
+      int64_t* h = offset.data() + c * num_buckets;
+      for (int64_t i = begin; i < end; ++i) {
+        const uint64_t key = dense_key(i);
+        elems[i] = lay.make(key, static_cast<uint64_t>(i));
+        ++h[key >> inner_bits];
+      }
+    });
+    // Bucket start positions; chunk c's rows of bucket d follow chunk c-1's (a stable partition).
+    bucket_begin.assign(num_buckets + 1, 0);
     int64_t running = 0;
     for (int64_t d = 0; d < num_buckets; ++d) {
       bucket_begin[d] = running;
@@ -287,50 +360,51 @@ void sort_and_emit(const L& lay, const DenseKey& dk, int64_t n, int64_t num_chun
       }
     }
     bucket_begin[num_buckets] = running;
-  }
-  // Pass 3: partition by the top bits into `sorted`.
-  for_each_chunk(n, num_chunks, [&](int64_t c, int64_t begin, int64_t end) {
-    int64_t* o = offset.data() + c * num_buckets;
-    for (int64_t i = begin; i < end; ++i) {
-      const Elem e = elems[i];
-      sorted[o[lay.key(e) >> inner_bits]++] = e;
+    // Pass 3: partition into `sorted`.
+    for_each_chunk(n, num_chunks, [&](int64_t c, int64_t begin, int64_t end) {
+      int64_t* o = offset.data() + c * num_buckets;
+      for (int64_t i = begin; i < end; ++i) {
+        const Elem e = elems[i];
+        sorted[o[lay.key(e) >> inner_bits]++] = e;
+      }
+    });
+    // Buckets go to tasks in contiguous runs of about equal point counts (LiDAR density is very
+    // uneven, so equal bucket counts would not balance).
+    tasks = std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads() * 4, n / 8192));
+    task_begin.assign(tasks + 1, num_buckets);
+    for (int64_t t = 0, d = 0; t < tasks; ++t) {
+      while (d < num_buckets && bucket_begin[d] < n * t / tasks) ++d;
+      task_begin[t] = d;
     }
-  });
-
-  // Buckets are handed to threads in contiguous runs of about equal point counts (LiDAR density
-  // is very uneven, so equal bucket counts would not balance).
-  const int64_t tasks = std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads() * 4, n / 8192));
-  std::vector<int64_t> task_begin(tasks + 1, num_buckets);
-  for (int64_t t = 0, d = 0; t < tasks; ++t) {
-    while (d < num_buckets && bucket_begin[d] < n * t / tasks) ++d;
-    task_begin[t] = d;
+    task_begin[0] = 0;
+    // Pass 4: sort each bucket in place (`elems` as ping-pong space) and count its voxels.
+    bucket_voxels.assign(num_buckets + 1, 0);
+    at::parallel_for(0, tasks, 1, [&](int64_t tb, int64_t te) {
+      std::vector<uint32_t> hist;
+      for (int64_t d = task_begin[tb]; d < task_begin[te]; ++d) {
+        const int64_t b = bucket_begin[d], e = bucket_begin[d + 1];
+        if (b == e) continue;
+        sort_bucket(lay, sorted + b, elems + b, e - b, inner_bits, hist);
+        int64_t heads = 1;
+        for (int64_t i = b + 1; i < e; ++i) heads += lay.key(sorted[i]) != lay.key(sorted[i - 1]);
+        bucket_voxels[d + 1] = heads;
+      }
+    });
+    for (int64_t d = 0; d < num_buckets; ++d) bucket_voxels[d + 1] += bucket_voxels[d];
   }
-  task_begin[0] = 0;
-
-  // Pass 4: sort each bucket in place (`elems` as ping-pong space) and count its voxels.
-  std::vector<int64_t> bucket_voxels(num_buckets + 1, 0);
-  at::parallel_for(0, tasks, 1, [&](int64_t tb, int64_t te) {
-    std::vector<uint32_t> hist(static_cast<size_t>(std::max(passes, 1)) << digit_bits);
-    for (int64_t d = task_begin[tb]; d < task_begin[te]; ++d) {
-      const int64_t b = bucket_begin[d], e = bucket_begin[d + 1];
-      if (b == e) continue;
-      sort_bucket(lay, sorted + b, elems + b, e - b, passes, digit_bits, hist.data());
-      int64_t heads = 1;
-      for (int64_t i = b + 1; i < e; ++i) heads += lay.key(sorted[i]) != lay.key(sorted[i - 1]);
-      bucket_voxels[d + 1] = heads;
-    }
-  });
-  for (int64_t d = 0; d < num_buckets; ++d) bucket_voxels[d + 1] += bucket_voxels[d];
-  const int64_t m = bucket_voxels[num_buckets];
+  const int64_t m = bucket_voxels.back();
 
   // Pass 5: outputs. Buckets never share a key, so voxel ids are bucket offsets + local ranks.
   coords = at::empty({m, 4}, int_opts);
   counts = at::empty({m}, long_opts);
   int32_t* coords_ptr = coords.data_ptr<int32_t>();
   int64_t* counts_ptr = counts.data_ptr<int64_t>();
-  uint64_t field_mask[4];
-  for (int f = 0; f < 4; ++f) field_mask[f] = (uint64_t(1) << dk.width[f]) - 1;
   at::parallel_for(0, tasks, 1, [&](int64_t tb, int64_t te) {
+    // Local copies: stores through int32_t* could alias a DenseKey member and force reloads.
+    const int sb = dk.shift[0], sx = dk.shift[1], sy = dk.shift[2];
+    const uint64_t mx = (uint64_t(1) << dk.width[1]) - 1, my = (uint64_t(1) << dk.width[2]) - 1,
+                   mz = (uint64_t(1) << dk.width[3]) - 1;
+    const int64_t b0 = dk.min[0], x0 = dk.min[1], y0 = dk.min[2], z0 = dk.min[3];
     const int64_t first = bucket_begin[task_begin[tb]], last = bucket_begin[task_begin[te]];
     int64_t vid = bucket_voxels[task_begin[tb]] - 1;
     int64_t run_start = first;
@@ -344,7 +418,10 @@ void sort_and_emit(const L& lay, const DenseKey& dk, int64_t n, int64_t num_chun
         run_start = i;
         prev = key;
         int32_t* c = coords_ptr + 4 * vid;
-        for (int f = 0; f < 4; ++f) c[f] = static_cast<int32_t>(((key >> dk.shift[f]) & field_mask[f]) + dk.min[f]);
+        c[0] = static_cast<int32_t>((key >> sb) + b0);  // b is the top field: no mask
+        c[1] = static_cast<int32_t>(((key >> sx) & mx) + x0);
+        c[2] = static_cast<int32_t>(((key >> sy) & my) + y0);
+        c[3] = static_cast<int32_t>((key & mz) + z0);
       }
       p2v_ptr[lay.index(e)] = vid;
     }

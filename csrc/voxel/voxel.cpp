@@ -57,7 +57,9 @@ void for_each_chunk(int64_t n, int64_t num_chunks, const F& fn) {
 }
 
 int64_t pick_num_chunks(int64_t n) {
-  constexpr int64_t kMinRowsPerChunk = 32768;
+  // Below ~130k rows (one LiDAR scan) the serial path (a few ms) wins: every parallel region is a
+  // barrier, and on a busy machine a barrier can wait out a whole scheduler time slice.
+  constexpr int64_t kMinRowsPerChunk = 131072;
   return std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), n / kMinRowsPerChunk));
 }
 
@@ -215,7 +217,7 @@ DigitPlan plan_digits(int bits, int64_t n) {
   return plan;
 }
 
-// Adds e's digits to the per-digit histograms (unrolled for the usual 1-3 digits).
+// Adds e's digits to the per-digit histograms (unrolled for the usual 1-4 digits).
 template <int kDigits, typename L>
 inline void count_digits(const L& lay, typename L::Elem e, const DigitPlan& plan, uint32_t* hist) {
   const uint64_t mask = (uint64_t(1) << plan.digit_bits) - 1;
@@ -227,13 +229,14 @@ inline void count_digits(const L& lay, typename L::Elem e, const DigitPlan& plan
   }
 }
 
-// Calls fn(std::integral_constant<int, D>) with D = plan.digits for 1..3, else D = 0 (generic).
+// Calls fn(std::integral_constant<int, D>) with D = plan.digits for 1..4, else D = 0 (generic).
 template <typename F>
 void dispatch_digits(const DigitPlan& plan, const F& fn) {
   switch (plan.digits) {
     case 1: fn(std::integral_constant<int, 1>{}); break;
     case 2: fn(std::integral_constant<int, 2>{}); break;
     case 3: fn(std::integral_constant<int, 3>{}); break;
+    case 4: fn(std::integral_constant<int, 4>{}); break;
     default: fn(std::integral_constant<int, 0>{}); break;
   }
 }

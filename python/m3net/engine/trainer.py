@@ -75,6 +75,8 @@ class Trainer:
             torch.cuda.set_device(device)
         self.device = device
         self.is_main = self.dist.is_main
+        if cfg.experiment.get("num_threads"):
+            torch.set_num_threads(int(cfg.experiment.num_threads))
         if cfg.experiment.deterministic:
             torch.use_deterministic_algorithms(True, warn_only=True)
         seed_everything(int(cfg.experiment.seed))

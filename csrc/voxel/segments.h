@@ -58,4 +58,17 @@ inline void check_coords(const at::Tensor& coords, const char* op, const char* n
                     coords.sizes());
 }
 
+inline void check_hash_query_inputs(const at::Tensor& keys, const at::Tensor& values, const at::Tensor& coords) {
+  constexpr const char* op = "m3net.hash_query";
+  check_dtype(keys, at::kLong, op, "table_keys");
+  check_dtype(values, at::kLong, op, "table_values");
+  TORCH_CHECK_VALUE(keys.dim() == 1 && keys.sizes() == values.sizes(), op,
+                    ": table_keys and table_values must be matching 1-D tensors");
+  const int64_t capacity = keys.size(0);
+  TORCH_CHECK_VALUE(capacity > 0 && (capacity & (capacity - 1)) == 0, op,
+                    ": table capacity must be a power of two (build it with hash_build)");
+  check_coords(coords, op, "coords");
+  check_same_device(keys, coords, op, "table_keys", "coords");
+}
+
 }  // namespace m3net

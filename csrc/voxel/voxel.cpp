@@ -599,16 +599,8 @@ std::tuple<at::Tensor, at::Tensor> hash_build_cpu(const at::Tensor& coords_in) {
 }
 
 at::Tensor hash_query_cpu(const at::Tensor& keys, const at::Tensor& values, const at::Tensor& coords_in) {
-  constexpr const char* op = "m3net.hash_query";
-  check_dtype(keys, at::kLong, op, "table_keys");
-  check_dtype(values, at::kLong, op, "table_values");
-  TORCH_CHECK_VALUE(keys.dim() == 1 && keys.sizes() == values.sizes(), op,
-                    ": table_keys and table_values must be matching 1-D tensors");
+  check_hash_query_inputs(keys, values, coords_in);
   const int64_t capacity = keys.size(0);
-  TORCH_CHECK_VALUE(capacity > 0 && (capacity & (capacity - 1)) == 0, op,
-                    ": table capacity must be a power of two (build it with hash_build)");
-  check_coords(coords_in, op, "coords");
-  check_same_device(keys, coords_in, op, "table_keys", "coords");
   const auto coords = coords_in.contiguous();
   const auto kc = keys.contiguous(), vc = values.contiguous();
   const int64_t q = coords.size(0);

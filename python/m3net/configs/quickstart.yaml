@@ -20,7 +20,7 @@ model:
     channels: [16, 16, 32, 64, 64, 32, 32, 32]
     layers: [1, 1, 1, 1, 1, 1, 1, 1]
 train:
-  epochs: 8
+  epochs: 10
   batch_size: 4
   iters_per_epoch: 60
   eval_interval: 0

@@ -1,0 +1,105 @@
+"""Collate sample dicts into one flat batch: points concatenated, a batch index, no padding."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+
+__all__ = ["PointBatch", "collate_samples", "input_features"]
+
+
+def input_features(coord: np.ndarray, feat: np.ndarray, feature_keys: Sequence[str]) -> np.ndarray:
+    """Model input ``[N, F']`` from coordinates and reader features; keys: x, y, z, intensity, feat<k>.
+
+    ``intensity`` is reader feature 0 (scaled to [0, 1] by every reader); ``feat1``... pick extras.
+    """
+    columns = []
+    for key in feature_keys:
+        if key in ("x", "y", "z"):
+            columns.append(coord[:, "xyz".index(key)])
+        elif key == "intensity":
+            columns.append(feat[:, 0] if feat.shape[1] else np.zeros(len(coord), np.float32))
+        elif key.startswith("feat") and key[4:].isdigit():
+            k = int(key[4:])
+            columns.append(feat[:, k] if k < feat.shape[1] else np.zeros(len(coord), np.float32))
+        else:
+            raise ValueError(f"unknown input feature {key!r}; use x, y, z, intensity or feat<k>")
+    return np.stack(columns, axis=1).astype(np.float32, copy=False)
+
+
+@dataclass
+class PointBatch:
+    """A batch of scans, flattened.
+
+    Attributes:
+        coord: ``[N, 3]`` float32 point coordinates (after alignment and augmentation).
+        feat: ``[N, F]`` float32 model input features.
+        batch: ``[N]`` int64 sample index of each point.
+        offsets: ``[B + 1]`` int64 point offsets (sample ``b`` is rows ``offsets[b]:offsets[b+1]``).
+        domain: ``[B]`` int64 dataset index of each sample.
+        voxel_size: ``[B, 3]`` float64 voxel size of each sample (its dataset's).
+        segment: ``[N]`` int64 unified labels (-1 ignore) or None.
+        segment_local: ``[N]`` int64 dataset-own labels (-1 ignore) or None.
+        names: frame ids.
+    """
+
+    coord: Tensor
+    feat: Tensor
+    batch: Tensor
+    offsets: Tensor
+    domain: Tensor
+    voxel_size: Tensor
+    segment: Tensor | None = None
+    segment_local: Tensor | None = None
+    names: list[str] = field(default_factory=list)
+
+    @property
+    def batch_size(self) -> int:
+        return int(self.domain.shape[0])
+
+    @property
+    def num_points(self) -> int:
+        return int(self.coord.shape[0])
+
+    def to(self, device: torch.device | str, non_blocking: bool = False) -> "PointBatch":
+        moved: dict[str, Any] = {}
+        for f in fields(self):
+            value = getattr(self, f.name)
+            moved[f.name] = value.to(device, non_blocking=non_blocking) if isinstance(value, Tensor) else value
+        return PointBatch(**moved)
+
+    def pin_memory(self) -> "PointBatch":  # called by DataLoader(pin_memory=True)
+        pinned = {f.name: getattr(self, f.name) for f in fields(self)}
+        for key, value in pinned.items():
+            if isinstance(value, Tensor):
+                pinned[key] = value.pin_memory()
+        return PointBatch(**pinned)
+
+
+def collate_samples(samples: Sequence[dict]) -> PointBatch:
+    """Concatenate samples (``coord``, ``input``, ``segment``..., ``domain``, ``voxel_size``, ``name``)."""
+    if not samples:
+        raise ValueError("cannot collate an empty batch")
+    counts = [len(s["coord"]) for s in samples]
+    offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    batch = np.repeat(np.arange(len(samples), dtype=np.int64), counts)
+
+    def stack_labels(key: str) -> Tensor | None:
+        if any(s.get(key) is None for s in samples):
+            return None
+        return torch.from_numpy(np.concatenate([s[key] for s in samples]).astype(np.int64, copy=False))
+
+    return PointBatch(
+        coord=torch.from_numpy(np.concatenate([s["coord"] for s in samples]).astype(np.float32, copy=False)),
+        feat=torch.from_numpy(np.concatenate([s["input"] for s in samples]).astype(np.float32, copy=False)),
+        batch=torch.from_numpy(batch),
+        offsets=torch.from_numpy(offsets),
+        domain=torch.tensor([int(s["domain"]) for s in samples], dtype=torch.long),
+        voxel_size=torch.tensor(np.stack([np.asarray(s["voxel_size"], np.float64) for s in samples])),
+        segment=stack_labels("segment"),
+        segment_local=stack_labels("segment_local"),
+        names=[str(s.get("name", "")) for s in samples],
+    )

@@ -1,0 +1,176 @@
+"""File readers and validation shared by the dataset readers. Every failure names the file."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Optional, Sequence
+
+import numpy as np
+import torch.utils.data
+
+from ..labels import LabelMap
+from ..scan import CameraView, DataFormatError, Scan
+
+__all__ = [
+    "ScanDataset",
+    "check_image_size",
+    "compact_instances",
+    "image_size",
+    "load_image",
+    "read_kitti_labels",
+    "read_points_bin",
+    "require_file",
+    "scale_intensity",
+]
+
+PathLike = os.PathLike | str
+
+
+def require_file(path: PathLike, what: str) -> Path:
+    """``path`` as a Path, or DataFormatError("missing <what>") naming it."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataFormatError(path, f"missing {what}")
+    return path
+
+
+def read_points_bin(path: PathLike, num_columns: int) -> np.ndarray:
+    """A raw float32 point file (KITTI ``.bin``, nuScenes ``.pcd.bin``) -> ``[N, num_columns]``."""
+    path = require_file(path, "point-cloud file")
+    size = path.stat().st_size
+    row_bytes = 4 * num_columns
+    if size % row_bytes:
+        raise DataFormatError(
+            path, f"size {size} B is not a multiple of {row_bytes} B ({num_columns} float32 per point): truncated or wrong format"
+        )
+    points = np.fromfile(path, dtype=np.float32).reshape(-1, num_columns)
+    bad = ~np.isfinite(points[:, :3]).all(axis=1)
+    if bad.any():
+        raise DataFormatError(path, f"{int(bad.sum())} points have NaN/inf coordinates (first at row {int(np.flatnonzero(bad)[0])})")
+    return points
+
+
+def read_kitti_labels(path: PathLike, num_points: int, dtype=np.uint32, semantic_bits: Optional[int] = 16):
+    """A SemanticKITTI-style ``.label`` file -> (raw semantic ids, raw instance ids or None).
+
+    ``semantic_bits=16``: lower 16 bits semantic, upper 16 instance (SemanticKITTI, SemanticPOSS ...);
+    ``None``: the whole value is the semantic id (SemanticSTF's int32 labels).
+    """
+    path = require_file(path, "label file")
+    itemsize = np.dtype(dtype).itemsize
+    size = path.stat().st_size
+    if size % itemsize:
+        raise DataFormatError(path, f"size {size} B is not a multiple of {itemsize} B per label: truncated")
+    labels = np.fromfile(path, dtype=dtype)
+    if labels.shape[0] != num_points:
+        raise DataFormatError(path, f"{labels.shape[0]} labels but the point cloud has {num_points} points")
+    if semantic_bits is None:
+        return labels.astype(np.int64), None
+    labels = labels.astype(np.int64)
+    return labels & ((1 << semantic_bits) - 1), labels >> semantic_bits
+
+
+def compact_instances(semantic: np.ndarray, raw_instance: np.ndarray, thing_mask: np.ndarray) -> np.ndarray:
+    """Per-frame unique instance ids: consecutive 1..M over (train class, raw instance) pairs.
+
+    Raw ids repeat across classes in SemanticKITTI (the same id under car and person), so the
+    class is part of the key. Points of stuff/ignored classes or with raw id 0 get 0.
+    """
+    out = np.zeros(semantic.shape[0], dtype=np.int64)
+    valid = (raw_instance > 0) & (semantic >= 0)
+    valid[valid] &= thing_mask[semantic[valid]]
+    if valid.any():
+        keys = semantic[valid] * (1 << 32) + raw_instance[valid]
+        _, inverse = np.unique(keys, return_inverse=True)
+        out[valid] = inverse.reshape(-1) + 1
+    return out
+
+
+def scale_intensity(values: np.ndarray, divisor: float) -> np.ndarray:
+    """Raw intensity -> ``[N, 1]`` float32 in [0, 1] (divided by the dataset's full-scale value)."""
+    return np.clip(values.astype(np.float32) / np.float32(divisor), 0.0, 1.0).reshape(-1, 1)
+
+
+def _pil():
+    try:
+        from PIL import Image
+    except ImportError as err:  # pragma: no cover - Pillow ships with the test environment
+        raise ImportError("reading camera images needs Pillow: pip install pillow") from err
+    return Image
+
+
+def image_size(path: PathLike) -> tuple[int, int]:
+    """``(H, W)`` of an image file, from its header only (no decoding)."""
+    path = require_file(path, "camera image")
+    try:
+        with _pil().open(path) as img:
+            width, height = img.size
+    except OSError as err:
+        raise DataFormatError(path, f"unreadable image ({err})") from err
+    return int(height), int(width)
+
+
+def load_image(path: PathLike) -> np.ndarray:
+    """An image file -> ``[H, W, 3]`` uint8 RGB (palette / grey images are converted)."""
+    path = require_file(path, "camera image")
+    try:
+        with _pil().open(path) as img:
+            return np.asarray(img.convert("RGB"), dtype=np.uint8)
+    except OSError as err:
+        raise DataFormatError(path, f"unreadable image ({err})") from err
+
+
+def check_image_size(path: PathLike, actual_hw: Sequence[int], expected_hw: Sequence[int]) -> None:
+    if tuple(actual_hw) != tuple(expected_hw):
+        raise DataFormatError(
+            path, f"image is {actual_hw[0]}x{actual_hw[1]} (HxW) but the calibration says {expected_hw[0]}x{expected_hw[1]}"
+        )
+
+
+def camera_view(name: str, image_path: Path, lidar2img: np.ndarray, load: bool,
+                expected_hw: Optional[Sequence[int]] = None) -> CameraView:
+    """A CameraView; the size comes from the image header and must match ``expected_hw`` if given."""
+    hw = image_size(image_path)
+    if expected_hw is not None:
+        check_image_size(image_path, hw, expected_hw)
+    image = load_image(image_path) if load else None
+    matrix = np.eye(4, dtype=np.float64)
+    lidar2img = np.asarray(lidar2img, dtype=np.float64)
+    matrix[: lidar2img.shape[0], :] = lidar2img
+    return CameraView(name=name, image=image, lidar2img=matrix, image_hw=hw, image_path=str(image_path))
+
+
+class ScanDataset(torch.utils.data.Dataset):
+    """Base class: a list of frames, ``__getitem__`` reads one and returns a validated :class:`Scan`."""
+
+    name: str = ""
+
+    def __init__(self, root: PathLike, split: str, load_images: bool = False,
+                 label_map: Optional[LabelMap] = None):
+        self.root = Path(root)
+        self.split = split
+        self.load_images = load_images
+        self.label_map = label_map
+        if not self.root.is_dir():
+            raise FileNotFoundError(f"{self.root}: dataset root does not exist")
+        # m3net-synth writes SYNTHETIC_README.md at its output root: mark every scan read from it.
+        self.synthetic = any((d / "SYNTHETIC_README.md").is_file() for d in (self.root, self.root.parent))
+        self.frames = self.list_frames()
+
+    def list_frames(self) -> list:
+        raise NotImplementedError
+
+    def read_frame(self, frame) -> Scan:
+        raise NotImplementedError
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __getitem__(self, index: int) -> Scan:
+        scan = self.read_frame(self.frames[index])
+        if self.synthetic:
+            scan.meta["synthetic"] = True
+        return scan.validate()
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(root={str(self.root)!r}, split={self.split!r}, frames={len(self)})"

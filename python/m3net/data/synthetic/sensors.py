@@ -1,0 +1,220 @@
+"""Sensor models of the SYNTHETIC benchmark: LiDARs and camera rigs that emulate each dataset.
+
+All poses are in the scene frame (ego frame at the LiDAR timestamp, origin on the ground).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .raycast import RayGrid, cast
+from .scene import FINE, Scene
+
+__all__ = ["CAMERA_RIGS", "LIDARS", "CameraModel", "LidarModel", "LidarSweep", "camera_grid", "scan_lidar"]
+
+
+def yaw_matrix(yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+# Optical camera axes (x right, y down, z forward) expressed in a forward-looking body frame.
+_OPTICAL_IN_BODY = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+
+
+@dataclass(frozen=True)
+class LidarModel:
+    name: str
+    inclinations_deg: tuple[float, ...]  # beam elevations, top to bottom
+    columns: int  # azimuth steps per revolution
+    mount: tuple[float, float, float]  # position in the scene frame
+    max_range: float
+    range_noise: float = 0.015  # m, 1 sigma
+    dropout: float = 0.03  # random return loss
+
+
+def _two_block_hdl64() -> tuple[float, ...]:
+    # HDL-64E: an upper block of 32 lasers +2 ... -8.33 deg and a sparser lower block down to -24.8.
+    return tuple(np.concatenate([np.linspace(2.0, -8.33, 32), np.linspace(-8.83, -24.8, 32)]).tolist())
+
+
+def _waymo_top() -> tuple[float, ...]:
+    # Non-uniform: dense near the horizon, sparse towards -17.6 deg.
+    frac = np.linspace(0.0, 1.0, 64) ** 1.5
+    return tuple((2.4 - 20.0 * frac).tolist())
+
+
+LIDARS: dict[str, LidarModel] = {
+    "semantickitti": LidarModel("HDL-64E", _two_block_hdl64(), 2048, (0.0, 0.0, 1.73), 120.0),
+    "nuscenes": LidarModel("HDL-32E", tuple(np.linspace(10.0, -30.0, 32).tolist()), 1200, (0.94, 0.0, 1.84), 70.0,
+                           range_noise=0.02),
+    "waymo": LidarModel("Waymo top LiDAR", _waymo_top(), 2048, (1.43, 0.0, 2.2), 75.0, range_noise=0.01),
+}
+
+
+@dataclass(frozen=True)
+class CameraModel:
+    """A pinhole camera. ``body_to_scene`` rotation/translation places its forward-looking body."""
+
+    name: str
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    yaw_deg: float
+    position: tuple[float, float, float]
+
+    @property
+    def intrinsic(self) -> np.ndarray:
+        return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1.0]])
+
+    def cam_to_scene(self, ego_offset: np.ndarray | None = None) -> np.ndarray:
+        """4x4 optical camera -> scene frame (``ego_offset``: where the ego is at the camera time)."""
+        out = np.eye(4)
+        out[:3, :3] = yaw_matrix(np.deg2rad(self.yaw_deg)) @ _OPTICAL_IN_BODY
+        out[:3, 3] = np.asarray(self.position) + (0 if ego_offset is None else ego_offset)
+        return out
+
+
+def _rig(specs, width: int, height: int, fx: float, scale: float) -> tuple[CameraModel, ...]:
+    """Cameras from (name, yaw, position, height or None, fx or None) at full resolution, scaled."""
+    cameras = []
+    for name, yaw, position, own_height, own_fx in specs:
+        h, f = own_height or height, own_fx or fx
+        cameras.append(CameraModel(name, round(width * scale), round(h * scale), f * scale, f * scale,
+                                   width * scale / 2, h * scale / 2, yaw, position))
+    return tuple(cameras)
+
+
+# Images are stored at reduced resolution (calibration scaled to match) to keep generation cheap.
+CAMERA_RIGS: dict[str, tuple[CameraModel, ...]] = {
+    "semantickitti": _rig([("image_2", 0.0, (0.27, 0.06, 1.65), None, None)], 1242, 375, 721.5, 0.5),
+    "nuscenes": _rig([
+        ("CAM_FRONT", 0.0, (1.70, 0.0, 1.51), None, 1266.0),
+        ("CAM_FRONT_RIGHT", -55.0, (1.55, -0.49, 1.50), None, 1260.0),
+        ("CAM_FRONT_LEFT", 55.0, (1.52, 0.49, 1.51), None, 1272.0),
+        ("CAM_BACK", 180.0, (0.03, 0.0, 1.58), None, 809.0),
+        ("CAM_BACK_LEFT", 110.0, (1.04, 0.48, 1.56), None, 1256.0),
+        ("CAM_BACK_RIGHT", -110.0, (1.01, -0.48, 1.56), None, 1259.0),
+    ], 1600, 900, 1266.0, 0.25),
+    "waymo": _rig([
+        ("FRONT", 0.0, (1.54, -0.02, 2.12), None, None),
+        ("FRONT_LEFT", 45.0, (1.50, 0.10, 2.12), None, None),
+        ("FRONT_RIGHT", -45.0, (1.49, -0.10, 2.12), None, None),
+        ("SIDE_LEFT", 90.0, (1.43, 0.12, 2.12), 886, None),
+        ("SIDE_RIGHT", -90.0, (1.43, -0.12, 2.12), 886, None),
+    ], 1920, 1280, 2070.0, 0.2),
+}
+
+
+def _lidar_grid(model: LidarModel) -> RayGrid:
+    origin = np.asarray(model.mount, dtype=np.float64)
+    elev = np.deg2rad(np.asarray(model.inclinations_deg))[:, None]
+    azim = (-np.pi + 2 * np.pi * (np.arange(model.columns) + 0.5) / model.columns)[None, :]
+    dirs = np.stack(np.broadcast_arrays(np.cos(elev) * np.cos(azim), np.cos(elev) * np.sin(azim),
+                                        np.sin(elev) * np.ones_like(azim)), axis=-1)
+    all_rows = slice(None)
+    columns = model.columns
+
+    def window(corners: np.ndarray):
+        rel = corners - origin
+        lo_xy, hi_xy = rel[:, :2].min(axis=0), rel[:, :2].max(axis=0)
+        if np.hypot(*np.clip(0.0, lo_xy, hi_xy)) > model.max_range:  # nearest footprint point too far
+            return None
+        if (lo_xy < 0.3).all() and (hi_xy > -0.3).all():  # the sensor is inside the footprint
+            return all_rows, np.arange(columns)
+        center = np.arctan2(rel[:, 1].mean(), rel[:, 0].mean())
+        diff = np.angle(np.exp(1j * (np.arctan2(rel[:, 1], rel[:, 0]) - center)))
+        lo = (center + diff.min() + np.pi) / (2 * np.pi) * columns - 0.5
+        hi = (center + diff.max() + np.pi) / (2 * np.pi) * columns - 0.5
+        return all_rows, np.arange(int(np.floor(lo)), int(np.ceil(hi)) + 1) % columns
+
+    return RayGrid(origin=origin, dirs=dirs, window=window)
+
+
+@dataclass
+class LidarSweep:
+    """Returns of one revolution: scene-frame points, fine class, instance, reflectivity, ring."""
+
+    points: np.ndarray
+    cls: np.ndarray
+    inst: np.ndarray
+    intensity: np.ndarray
+    ring: np.ndarray
+
+
+# Reflectivity per fine class (retro-reflective signs and markings bright, dark asphalt low).
+_REFLECTIVITY = np.zeros(len(FINE))
+for _name, _value in {
+    "road": 0.12, "lane_marking": 0.75, "sidewalk": 0.25, "parking": 0.16, "curb": 0.3, "other_ground": 0.22,
+    "terrain": 0.35, "building": 0.3, "fence": 0.2, "vegetation": 0.45, "trunk": 0.28, "pole": 0.4,
+    "traffic_sign": 0.95, "traffic_light": 0.5, "cone": 0.85, "barrier": 0.55, "car": 0.32, "truck": 0.38,
+    "bus": 0.4, "trailer": 0.36, "construction_vehicle": 0.6, "bicycle": 0.3, "motorcycle": 0.33,
+    "bicycle_ridden": 0.27, "motorcycle_ridden": 0.3, "pedestrian": 0.22,
+}.items():
+    _REFLECTIVITY[FINE[_name]] = _value
+
+
+def scan_lidar(model: LidarModel, scene: Scene, rng: np.random.Generator, grid_cache: dict | None = None) -> LidarSweep:
+    """Ray-cast one revolution with range noise, dropouts and material-dependent intensity."""
+    if grid_cache is not None and model.name in grid_cache:
+        grid = grid_cache[model.name]
+    else:
+        grid = _lidar_grid(model)
+        if grid_cache is not None:
+            grid_cache[model.name] = grid
+    hits = cast(grid, scene, model.max_range)
+    t = hits.t.reshape(-1)
+    keep = np.isfinite(t)
+    keep &= rng.random(t.shape[0]) > model.dropout
+    dirs = grid.dirs.reshape(-1, 3)[keep]
+    normal = hits.normal.reshape(-1, 3)[keep]
+    cls = hits.cls.reshape(-1)[keep]
+    rng_t = t[keep] + rng.normal(0.0, model.range_noise, keep.sum())
+    cos_inc = np.abs(np.einsum("ij,ij->i", dirs, normal))
+    reflect = _REFLECTIVITY[cls]
+    intensity = reflect * (0.45 + 0.55 * cos_inc) * np.exp(-rng_t / 250.0) + rng.normal(0, 0.02, cls.shape[0])
+    # Dark, grazing, far returns fall below the detection threshold.
+    weak = intensity < 0.04 * (rng_t / 40.0) ** 2
+    ring = np.repeat(np.arange(grid.dirs.shape[0]), grid.dirs.shape[1])[keep]
+    sel = ~weak
+    return LidarSweep(
+        points=(grid.origin + rng_t[:, None] * dirs)[sel],
+        cls=cls[sel],
+        inst=hits.inst.reshape(-1)[keep][sel],
+        intensity=np.clip(intensity[sel], 0.0, 1.0),
+        ring=ring[sel],
+    )
+
+
+def camera_grid(camera: CameraModel, cam_to_scene: np.ndarray, subsample: int) -> RayGrid:
+    """Rays through every ``subsample``-th pixel centre (in stored-image pixel units)."""
+    h, w = camera.height // subsample, camera.width // subsample
+    u = (np.arange(w) + 0.5) * subsample - 0.5
+    v = (np.arange(h) + 0.5) * subsample - 0.5
+    uu, vv = np.meshgrid(u, v)
+    local = np.stack([(uu - camera.cx) / camera.fx, (vv - camera.cy) / camera.fy, np.ones_like(uu)], axis=-1)
+    local /= np.linalg.norm(local, axis=-1, keepdims=True)
+    rot, origin = cam_to_scene[:3, :3], cam_to_scene[:3, 3].copy()
+    dirs = local @ rot.T
+    scene_to_cam = np.linalg.inv(cam_to_scene)
+
+    def window(corners: np.ndarray):
+        cam = corners @ scene_to_cam[:3, :3].T + scene_to_cam[:3, 3]
+        z = cam[:, 2]
+        if (z < 0.1).all():
+            return None
+        if (z < 0.1).any():
+            return slice(None), np.arange(w)
+        px = (camera.fx * cam[:, 0] / z + camera.cx + 0.5) / subsample - 0.5
+        py = (camera.fy * cam[:, 1] / z + camera.cy + 0.5) / subsample - 0.5
+        c0, c1 = max(int(np.floor(px.min())), 0), min(int(np.ceil(px.max())) + 1, w)
+        r0, r1 = max(int(np.floor(py.min())), 0), min(int(np.ceil(py.max())) + 1, h)
+        if c0 >= c1 or r0 >= r1:
+            return None
+        return slice(r0, r1), np.arange(c0, c1)
+
+    return RayGrid(origin=origin, dirs=dirs, window=window)

@@ -72,6 +72,7 @@ class Trainer:
         if device.type == "cuda" and self.dist.world_size > 1:
             device = torch.device("cuda", self.dist.local_rank)
         if device.type == "cuda":
+            device = torch.device("cuda", device.index if device.index is not None else torch.cuda.current_device())
             torch.cuda.set_device(device)
         self.device = device
         self.is_main = self.dist.is_main

@@ -12,31 +12,35 @@ __all__ = ["lovasz_softmax", "lovasz_softmax_from_probs"]
 
 
 def _lovasz_grad(fg_sorted: Tensor) -> Tensor:
-    """Gradient of the Lovasz extension of the Jaccard loss, column-wise for ``[N, C]`` sorted masks."""
-    total = fg_sorted.sum(dim=0, keepdim=True)
-    intersection = total - fg_sorted.cumsum(dim=0)
-    union = total + (1.0 - fg_sorted).cumsum(dim=0)
+    """Gradient of the Lovasz extension of the Jaccard loss, row-wise for ``[C, N]`` sorted masks."""
+    total = fg_sorted.sum(dim=1, keepdim=True)
+    intersection = total - fg_sorted.cumsum(dim=1)
+    union = total + (1.0 - fg_sorted).cumsum(dim=1)
     jaccard = 1.0 - intersection / union
-    return torch.cat([jaccard[:1], jaccard[1:] - jaccard[:-1]], dim=0)
+    return torch.cat([jaccard[:, :1], jaccard[:, 1:] - jaccard[:, :-1]], dim=1)
 
 
 def lovasz_softmax_from_probs(probs: Tensor, target: Tensor, ignore_index: int = -1, classes: str = "present") -> Tensor:
     """Lovasz-softmax of class probabilities ``[N, C]`` against labels ``[N]`` (``ignore_index`` skipped)."""
+    if classes not in ("present", "all"):
+        raise ValueError(f"classes must be 'present' or 'all', got {classes!r}")
     keep = target != ignore_index
     probs, target = probs[keep], target[keep]
     if target.numel() == 0:
         return probs.sum() * 0.0
-    fg = torch.nn.functional.one_hot(target, probs.shape[1]).to(probs.dtype)
-    errors = (fg - probs).abs()
-    errors_sorted, order = torch.sort(errors, dim=0, descending=True)
-    fg_sorted = fg.gather(0, order)
-    per_class = (errors_sorted * _lovasz_grad(fg_sorted)).sum(dim=0)
+    num_classes = probs.shape[1]
     if classes == "present":
-        present = fg.sum(dim=0) > 0
-        return per_class[present].mean()
-    if classes == "all":
-        return per_class.mean()
-    raise ValueError(f"classes must be 'present' or 'all', got {classes!r}")
+        # Only the classes that occur are averaged: sort just those (a mixed batch of three
+        # datasets has ~30 unified classes, a single scan far fewer).
+        chosen = torch.bincount(target, minlength=num_classes).nonzero().squeeze(1)
+    else:
+        chosen = torch.arange(num_classes, device=probs.device)
+    # [C', N] rows: contiguous along the sorted dimension.
+    fg = (target.unsqueeze(0) == chosen.unsqueeze(1)).to(probs.dtype)
+    errors = (fg - probs.t().index_select(0, chosen)).abs()
+    errors_sorted, order = torch.sort(errors, dim=1, descending=True)
+    fg_sorted = fg.gather(1, order)
+    return (errors_sorted * _lovasz_grad(fg_sorted)).sum(dim=1).mean()
 
 
 def lovasz_softmax(logits: Tensor, target: Tensor, ignore_index: int = -1, classes: str = "present") -> Tensor:

@@ -97,38 +97,42 @@ class DecoupledBatchNorm(nn.Module):
         return (x * scale.index_select(0, domain) + shift.index_select(0, domain)).to(feats.dtype)
 
     def _batch_statistics(self, x: Tensor, domain: Tensor) -> tuple[Tensor, Tensor]:
-        """Per-domain mean and biased variance (two passes for accuracy); updates running stats."""
-        num_domains, channels = self.num_domains, self.num_features
-        ones = torch.ones(x.shape[0], 1, dtype=x.dtype, device=x.device)
-        sums = torch.zeros(num_domains, channels + 1, dtype=x.dtype, device=x.device)
-        sums = sums.index_add(0, domain, torch.cat([x, ones], dim=1))
-        if self.sync:
-            sums = _distributed_sum(sums)
-        count = sums[:, channels:]
-        mean = sums[:, :channels] / count.clamp(min=1)
-        centered = x - mean.index_select(0, domain)
-        sq = torch.zeros(num_domains, channels, dtype=x.dtype, device=x.device).index_add(0, domain, centered * centered)
-        if self.sync:
-            sq = _distributed_sum(sq)
-        var = sq / count.clamp(min=1)
+        """Per-domain mean and biased variance (two passes for accuracy); updates running stats.
+
+        Per-domain sums are GEMMs with the ``[M, D]`` one-hot domain matrix rather than
+        ``index_add``: with D = 2..3 rows, scatter-adds serialise on a handful of addresses (GPU
+        atomics) while a skinny GEMM is fast and deterministic. Autocast is off so the sums of
+        hundreds of thousands of voxels never round to fp16.
+        """
+        with torch.autocast(device_type=x.device.type, enabled=False):
+            onehot = torch.nn.functional.one_hot(domain, self.num_domains).to(x.dtype)  # [M, D]
+            count = onehot.sum(dim=0).unsqueeze(1)  # [D, 1]
+            sums = onehot.t() @ x  # [D, C]
+            if self.sync:
+                stats = _distributed_sum(torch.cat([sums, count], dim=1))
+                sums, count = stats[:, :-1], stats[:, -1:]
+            mean = sums / count.clamp(min=1)
+            centered = x - onehot @ mean
+            sq = onehot.t() @ (centered * centered)
+            if self.sync:
+                sq = _distributed_sum(sq)
+            var = sq / count.clamp(min=1)
         self._update_running(mean.detach(), var.detach(), count.detach().squeeze(1))
-        present = (count > 0).expand_as(mean)
-        # Domains absent from the batch fall back to running stats (their rows are not used anyway).
+        present = count > 0
+        # Domains absent from the batch keep their running stats (their rows are not used anyway).
         mean = torch.where(present, mean, self.running_mean)
         var = torch.where(present, var, self.running_var)
         return mean, var
 
     @torch.no_grad()
     def _update_running(self, mean: Tensor, var: Tensor, count: Tensor) -> None:
-        present = count > 0
-        if not bool(present.any()):
-            return
+        """Momentum update of the domains present in the batch (no host synchronisation)."""
+        present = (count > 0).unsqueeze(1)
         unbiased = var * (count / (count - 1).clamp(min=1)).unsqueeze(1)
         m = self.momentum
-        rows = present.nonzero().squeeze(1)
-        self.running_mean[rows] = (1 - m) * self.running_mean[rows] + m * mean[rows]
-        self.running_var[rows] = (1 - m) * self.running_var[rows] + m * unbiased[rows]
-        self.num_batches_tracked[rows] += 1
+        self.running_mean.copy_(torch.where(present, (1 - m) * self.running_mean + m * mean, self.running_mean))
+        self.running_var.copy_(torch.where(present, (1 - m) * self.running_var + m * unbiased, self.running_var))
+        self.num_batches_tracked += present.squeeze(1).long()
 
 
 def decoupled_norm_layer(

@@ -317,3 +317,16 @@ def test_transfer_datasets_read(tmp_path):
     np.full(n, 3, np.uint32).tofile(rellis / "00000/os1_cloud_node_semantickitti_label_id/000000.label")
     (rellis / "pt_train.lst").write_text("00000/os1_cloud_node_kitti_bin/000000.bin 00000/os1_cloud_node_semantickitti_label_id/000000.label\n")
     assert (build_dataset("rellis3d", rellis, "train")[0].semantic == 0).all()  # grass
+
+
+def test_nuscenes_without_camera_files_uses_table_sizes(tmp_path):
+    """LiDAR-only download: camera blobs absent, sizes come from sample_data.json."""
+    _write_nuscenes_demo(tmp_path)
+    jpgs = list(tmp_path.rglob("*.jpg"))
+    assert jpgs
+    for jpg in jpgs:
+        jpg.unlink()
+    scan = build_dataset("nuscenes", tmp_path, "mini_train")[0]
+    assert scan.cameras and all(cam.image is None and cam.image_hw == (900, 1600) for cam in scan.cameras)
+    with pytest.raises(Exception, match="CAM_"):
+        build_dataset("nuscenes", tmp_path, "mini_train", load_images=True)[0]

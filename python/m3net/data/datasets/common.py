@@ -129,11 +129,19 @@ def check_image_size(path: PathLike, actual_hw: Sequence[int], expected_hw: Sequ
 
 def camera_view(name: str, image_path: Path, lidar2img: np.ndarray, load: bool,
                 expected_hw: Optional[Sequence[int]] = None) -> CameraView:
-    """A CameraView; the size comes from the image header and must match ``expected_hw`` if given."""
-    hw = image_size(image_path)
-    if expected_hw is not None:
-        check_image_size(image_path, hw, expected_hw)
-    image = load_image(image_path) if load else None
+    """A CameraView; the size comes from the image header and must match ``expected_hw`` if given.
+
+    Without ``load``, a known size and no file on disk (a LiDAR-only download without the camera
+    blobs), the size is taken from the calibration table so projection still works.
+    """
+    if not load and expected_hw is not None and not Path(image_path).exists():
+        hw = (int(expected_hw[0]), int(expected_hw[1]))
+        image = None
+    else:
+        hw = image_size(image_path)
+        if expected_hw is not None:
+            check_image_size(image_path, hw, expected_hw)
+        image = load_image(image_path) if load else None
     matrix = np.eye(4, dtype=np.float64)
     lidar2img = np.asarray(lidar2img, dtype=np.float64)
     matrix[: lidar2img.shape[0], :] = lidar2img

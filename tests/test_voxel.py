@@ -294,3 +294,17 @@ def test_hash_layout_is_canonical(device):
             assert torch.equal(torch.ops.m3net.hash_build(coords)[0], keys_a)
         finally:
             torch.set_num_threads(threads)
+
+
+def test_voxelize_parallel_path_matches_reference():
+    """Inputs past the serial threshold take the partitioned multi-threaded path."""
+    g = torch.Generator().manual_seed(7)
+    points = (torch.rand(300_000, 3, generator=g) - 0.5) * torch.tensor([100.0, 100.0, 8.0])
+    batch = torch.randint(0, 3, (300_000,), generator=g)
+    voxel_size = torch.tensor([[0.05] * 3, [0.1] * 3, [0.2, 0.2, 0.1]])
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        _check_against_reference(points, batch, voxel_size)
+    finally:
+        torch.set_num_threads(threads)

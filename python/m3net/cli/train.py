@@ -57,13 +57,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.print_config:
             print(yaml.safe_dump(cfg.to_dict(), sort_keys=False))
             return 0
+        finished = False
         try:
             trainer = Trainer(cfg, run_dir=args.run_dir, resume=resume)
             trainer.train()
             if trainer.is_main:
                 print(f"run folder: {trainer.run_dir}")
+            finished = True
         finally:
-            cleanup_distributed()
+            cleanup_distributed(finished)
     return 0
 
 

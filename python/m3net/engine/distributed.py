@@ -70,8 +70,12 @@ def init_distributed(device: torch.device, timeout_s: float = 1800.0) -> DistInf
     )
 
 
-def cleanup_distributed() -> None:
+def cleanup_distributed(finished: bool = False) -> None:
+    """Tear the process group down. After a finished run, ranks first meet at a barrier: a rank that
+    destroys its gloo group while a peer still has a collective in flight can abort that peer."""
     if dist.is_available() and dist.is_initialized():
+        if finished:
+            dist.barrier()
         dist.destroy_process_group()
 
 

@@ -1,6 +1,8 @@
 """File readers and validation shared by the dataset readers. Every failure names the file."""
 from __future__ import annotations
 
+import abc
+
 import os
 from pathlib import Path
 from typing import Optional, Sequence
@@ -148,7 +150,7 @@ def camera_view(name: str, image_path: Path, lidar2img: np.ndarray, load: bool,
     return CameraView(name=name, image=image, lidar2img=matrix, image_hw=hw, image_path=str(image_path))
 
 
-class ScanDataset(torch.utils.data.Dataset):
+class ScanDataset(torch.utils.data.Dataset, abc.ABC):
     """Base class: a list of frames, ``__getitem__`` reads one and returns a validated :class:`Scan`."""
 
     name: str = ""
@@ -165,11 +167,13 @@ class ScanDataset(torch.utils.data.Dataset):
         self.synthetic = any((d / "SYNTHETIC_README.md").is_file() for d in (self.root, self.root.parent))
         self.frames = self.list_frames()
 
+    @abc.abstractmethod
     def list_frames(self) -> list:
-        raise NotImplementedError
+        """The split's frames, in a fixed order (each reader's own frame description)."""
 
+    @abc.abstractmethod
     def read_frame(self, frame) -> Scan:
-        raise NotImplementedError
+        """Read one frame from disk into a :class:`Scan`."""
 
     def __len__(self) -> int:
         return len(self.frames)

@@ -23,3 +23,37 @@ def realdata_path(relative: str) -> Path:
 @pytest.fixture(params=DEVICES)
 def device(request) -> str:
     return request.param
+
+
+def tiny_run_overrides(root: Path, *, num_train: int, half_extent: float, voxel: float, max_points: int,
+                       extra: tuple[str, ...] = ()) -> list[str]:
+    """Config overrides for tiny, fast training runs on a tiny synthetic benchmark generated in `root`
+    (generated here, once). nuScenes gets twice the voxel size, as in the paper's 1:2:1 ratio."""
+    from m3net.config import load_config
+    from m3net.engine.data_setup import ensure_synthetic_data
+
+    e = half_extent
+    overrides = [
+        f"data.synthetic.root={root}",
+        f"data.synthetic.num_train={num_train}",
+        "data.synthetic.num_val=1",
+        "data.num_workers=0",
+        f"data.voxel_size={{semantickitti: {voxel}, nuscenes: {2 * voxel}, waymo: {voxel}}}",
+        f"data.point_range.semantickitti=[-{e}, -{e}, -4, {e}, {e}, 2]",
+        f"data.point_range.nuscenes=[-{e}, -{e}, -5, {e}, {e}, 3]",
+        f"data.point_range.waymo=[-{e}, -{e}, -4, {e}, {e}, 4]",
+        f"data.max_points={max_points}",
+        "data.eval_max_scans=1",
+        "model.backbone.channels=[8, 8, 8, 8, 8, 8, 8, 8]",
+        "model.backbone.layers=[1, 1, 1, 1, 1, 1, 1, 1]",
+        *extra,
+        "train.batch_size=2",
+        "train.epochs=1",
+        "train.iters_per_epoch=2",
+        "train.eval_interval=0",
+        "experiment.progress_bar=false",
+        "experiment.tensorboard=false",
+    ]
+    cfg = load_config("quickstart", overrides)
+    ensure_synthetic_data(cfg.data, cfg.data.datasets, log=lambda m: None)
+    return overrides

@@ -12,7 +12,7 @@ import torch
 import torch.multiprocessing as mp
 
 from m3net.config import load_config
-from m3net.engine.data_setup import ensure_synthetic_data
+from conftest import tiny_run_overrides
 
 
 def _free_port() -> int:
@@ -23,32 +23,8 @@ def _free_port() -> int:
 
 @pytest.fixture(scope="module")
 def ddp_overrides(tmp_path_factory) -> list[str]:
-    root = tmp_path_factory.mktemp("synthetic-ddp")
-    overrides = [
-        f"data.synthetic.root={root}",
-        "data.synthetic.num_train=2",
-        "data.synthetic.num_val=1",
-        "data.num_workers=0",
-        "data.voxel_size={semantickitti: 0.6, nuscenes: 1.2, waymo: 0.6}",
-        "data.point_range.semantickitti=[-12, -12, -4, 12, 12, 2]",
-        "data.point_range.nuscenes=[-12, -12, -5, 12, 12, 3]",
-        "data.point_range.waymo=[-12, -12, -4, 12, 12, 4]",
-        "data.max_points=3000",
-        "data.eval_max_scans=1",
-        "model.backbone.channels=[8, 8, 8, 8, 8, 8, 8, 8]",
-        "model.backbone.layers=[1, 1, 1, 1, 1, 1, 1, 1]",
-        "model.norm.type=decoupled",
-        "model.norm.sync=true",
-        "train.batch_size=2",
-        "train.epochs=1",
-        "train.iters_per_epoch=2",
-        "train.eval_interval=0",
-        "experiment.progress_bar=false",
-        "experiment.tensorboard=false",
-    ]
-    cfg = load_config("quickstart", overrides)
-    ensure_synthetic_data(cfg.data, cfg.data.datasets, log=lambda m: None)
-    return overrides
+    return tiny_run_overrides(tmp_path_factory.mktemp("synthetic-ddp"), num_train=2, half_extent=12, voxel=0.6,
+                              max_points=3000, extra=("model.norm.type=decoupled", "model.norm.sync=true"))
 
 
 def _worker(rank: int, world_size: int, port: int, overrides: list[str], out_dir: str) -> None:

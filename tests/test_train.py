@@ -11,9 +11,9 @@ import pytest
 import torch
 
 from m3net.config import load_config
+from conftest import tiny_run_overrides
 from m3net.data.collate import PointBatch
 from m3net.engine import DatasetRootError, Hook, Trainer, build_data_setup, resolve_device
-from m3net.engine.data_setup import ensure_synthetic_data
 from m3net.models import DecoupledBatchNorm, Segmentor, build_model, mask_logits, voxel_majority_labels
 from m3net.models.point_mlp import PointMLP
 from m3net.sparse import SparseTensor
@@ -123,30 +123,8 @@ def test_segmentor_scores_each_sample_on_its_own_classes():
 @pytest.fixture(scope="session")
 def tiny_overrides(tmp_path_factory) -> list[str]:
     """Overrides for tiny, fast runs on a tiny synthetic benchmark (generated once per session)."""
-    root = tmp_path_factory.mktemp("synthetic")
-    overrides = [
-        f"data.synthetic.root={root}",
-        "data.synthetic.num_train=3",
-        "data.synthetic.num_val=1",
-        "data.num_workers=0",
-        "data.voxel_size={semantickitti: 0.5, nuscenes: 1.0, waymo: 0.5}",
-        "data.point_range.semantickitti=[-15, -15, -4, 15, 15, 2]",
-        "data.point_range.nuscenes=[-15, -15, -5, 15, 15, 3]",
-        "data.point_range.waymo=[-15, -15, -4, 15, 15, 4]",
-        "data.max_points=4000",
-        "data.eval_max_scans=1",
-        "model.backbone.channels=[8, 8, 8, 8, 8, 8, 8, 8]",
-        "model.backbone.layers=[1, 1, 1, 1, 1, 1, 1, 1]",
-        "train.batch_size=2",
-        "train.epochs=1",
-        "train.iters_per_epoch=2",
-        "train.eval_interval=0",
-        "experiment.progress_bar=false",
-        "experiment.tensorboard=false",
-    ]
-    cfg = load_config("quickstart", overrides)
-    ensure_synthetic_data(cfg.data, cfg.data.datasets, log=lambda m: None)
-    return overrides
+    return tiny_run_overrides(tmp_path_factory.mktemp("synthetic"), num_train=3, half_extent=15, voxel=0.5,
+                              max_points=4000)
 
 
 def _params(model: torch.nn.Module) -> dict[str, torch.Tensor]:

@@ -15,8 +15,13 @@ Rows, same points and parameters (bandwidth 1.2, bin seeding, min_bin_freq 1, cl
 A method is skipped at the next size once its projected time (x size ratio, squared for N x N)
 exceeds --budget seconds.
 
+The torch S x N reference runs on the CPU (it is an oracle, not a contender); the DS-Net N x N
+shift runs on --device. Ends with a markdown table on stdout (device named); --out writes the JSON
+after every size, and --resume skips the sizes an existing --out already holds.
+
 Usage:
-  python benchmarks/bench_mean_shift.py [--device cpu|cuda] [--sizes 1000,...] [--out result.json]
+  python benchmarks/bench_mean_shift.py [--device cpu|cuda] [--sizes 1000,...] [--out result.json] [--resume]
+  python benchmarks/bench_mean_shift.py --device cuda --budget 30 --out ms_cuda.json   # ~3 min on an H100 box
 """
 from __future__ import annotations
 
@@ -79,6 +84,7 @@ def main() -> None:
     parser.add_argument("--budget", type=float, default=90.0, help="skip a method once its projected time exceeds this (s)")
     parser.add_argument("--dense-limit", type=float, default=1.5e9, help="largest S x N x D entries of the S x N reference")
     parser.add_argument("--out", default=None)
+    parser.add_argument("--resume", action="store_true", help="keep the rows of an existing --out, run the missing sizes")
     args = parser.parse_args()
     device = torch.device(args.device)
     threads = torch.get_num_threads()
@@ -95,7 +101,33 @@ def main() -> None:
     projected: dict[str, float] = {}
     rows = []
     previous = None
+    name = torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"
+
+    def result() -> dict:
+        return {
+            "workload": "SYNTHETIC shifted thing points (see bench_mean_shift.py)",
+            "device": name, "torch": torch.__version__, "sklearn": sklearn_version, "torch_threads": threads,
+            "sklearn_jobs": jobs, "bandwidth": BANDWIDTH, "rows": rows,
+        }
+
+    if args.resume and args.out:
+        try:
+            with open(args.out) as f:
+                old = json.load(f)
+            if old.get("device") == name:
+                rows = [r for r in old["rows"] if r["points"] in sizes]
+                print(f"resuming: {len(rows)} size(s) from {args.out}", flush=True)
+        except FileNotFoundError:
+            pass
+    for r in rows:  # the budget projections continue from the kept rows
+        for key, col in (("sklearn", "sklearn_s"), ("dense_sxn", "torch_dense_sxn_s"), ("dense_nxn", "torch_dense_nxn_s")):
+            if col in r:
+                projected[key] = r[col]
+        previous = r["points"]
+    done = {r["points"] for r in rows}
     for n in sizes:
+        if n in done:
+            continue
         x64 = shifted_thing_points(n)
         points = torch.from_numpy(x64).to(device)
         ratio = n / previous if previous else 1.0
@@ -143,35 +175,49 @@ def main() -> None:
             projected["dense_sxn"] = projected.get("dense_sxn", 0.0) * ratio
         if allowed("dense_nxn", 2):
             pts32 = points.float()
-            row["torch_dense_nxn_s"] = projected["dense_nxn"] = timed(lambda: dense_flat_kernel_shift(pts32, BANDWIDTH), device, 1)
+            try:
+                row["torch_dense_nxn_s"] = projected["dense_nxn"] = timed(lambda: dense_flat_kernel_shift(pts32, BANDWIDTH), device, 1)
+            except torch.OutOfMemoryError:
+                row["torch_dense_nxn_s"] = None
+                projected["dense_nxn"] = float("inf")
+                torch.cuda.empty_cache()
         else:
             projected["dense_nxn"] = projected["dense_nxn"] * ratio**2
         rows.append(row)
         previous = n
         print(json.dumps(row), flush=True)
+        if args.out:  # after every size: a cut-off run keeps what it measured (--resume continues)
+            with open(args.out, "w") as f:
+                json.dump(result(), f, indent=2)
 
-    name = torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"
-    result = {
-        "workload": "SYNTHETIC shifted thing points (see bench_mean_shift.py)",
-        "device": name, "torch": torch.__version__, "sklearn": sklearn_version, "torch_threads": threads,
-        "sklearn_jobs": jobs, "bandwidth": BANDWIDTH, "rows": rows,
-    }
     if args.out:
         with open(args.out, "w") as f:
-            json.dump(result, f, indent=2)
-    print(f"\ndevice: {name}   torch {torch.__version__}   threads {threads}   scikit-learn {sklearn_version} n_jobs={jobs}")
-    head = f"{'points':>8} {'seeds':>7} {'clusters':>8} {'m3net ms':>10} {'1thr ms':>9} {'1thr cpu':>9} {'sklearn s':>10} " \
-           f"{'speedup':>8} {'1thr spd':>8} {'equal':>6} {'S×N s':>8} {'N×N s':>8}"
-    print(head)
-    fmt = lambda v, spec: "-" if v is None else format(v, spec)  # noqa: E731
-    ms = lambda key, r: None if key not in r else 1e3 * r[key]  # noqa: E731
+            json.dump(result(), f, indent=2)
+    print(f"\ndevice: {name}   torch {torch.__version__}   torch threads {threads}   scikit-learn {sklearn_version} "
+          f"n_jobs={jobs}   bandwidth {BANDWIDTH}   SYNTHETIC workload")
+    cpu = device.type == "cpu"
+    cols = ["points", "seeds", "clusters", f"m3net {name}"] + (["m3net 1 thr", "1 thr CPU time"] if cpu else []) + \
+        ["scikit-learn", "speed-up", "labels == sklearn (ARI)", "torch S x N (CPU)", f"torch N x N (DS-Net, {name})"]
+    print("| " + " | ".join(cols) + " |")
+    print("|" + "---|" * len(cols))
+    ms = lambda v: "-" if v is None else f"{1e3 * v:.2f} ms"  # noqa: E731
+    sec = lambda v: "skipped" if v is None else f"{v:.2f} s"  # noqa: E731
     for r in rows:
-        print(f"{r['points']:>8} {r['seeds']:>7} {r['clusters']:>8} {fmt(ms('m3net_s', r), '10.2f')} "
-              f"{fmt(ms('m3net_1thread_s', r), '>9.2f')} {fmt(ms('m3net_1thread_cpu_s', r), '>9.2f')} "
-              f"{fmt(r.get('sklearn_s'), '>10.2f')} {fmt(r.get('speedup_vs_sklearn'), '>8.0f')} "
-              f"{fmt(r.get('speedup_1thread_vs_sklearn'), '>8.0f')} {str(r.get('labels_equal_sklearn', '-')):>6} "
-              f"{fmt(r.get('torch_dense_sxn_s'), '>8.2f')} {fmt(r.get('torch_dense_nxn_s'), '>8.2f')}")
+        cells = [f"{r['points']:,}", f"{r['seeds']:,}", str(r["clusters"]), ms(r.get("m3net_s"))]
+        if cpu:
+            cells += [ms(r.get("m3net_1thread_s")), ms(r.get("m3net_1thread_cpu_s"))]
+        equal = "-" if "labels_equal_sklearn" not in r else f"{'yes' if r['labels_equal_sklearn'] else 'no'} ({r['ari_vs_sklearn']:.3f})"
+        speed = "-" if "speedup_vs_sklearn" not in r else f"{r['speedup_vs_sklearn']:.0f}x"
+        nxn = "OOM" if "torch_dense_nxn_s" in r and r["torch_dense_nxn_s"] is None else sec(r.get("torch_dense_nxn_s"))
+        cells += [sec(r.get("sklearn_s")), speed, equal, sec(r.get("torch_dense_sxn_s")), nxn]
+        print("| " + " | ".join(cells) + " |")
+    first, last = rows[0], rows[-1]
+    if len(rows) > 1 and first.get("m3net_s") and last.get("m3net_s"):
+        import math
 
+        slope = math.log(last["m3net_s"] / first["m3net_s"]) / math.log(last["points"] / first["points"])
+        print(f"\ncost growth {first['points']:,} -> {last['points']:,} points: {ms(first['m3net_s'])} -> "
+              f"{ms(last['m3net_s'])} (~N^{slope:.2f})")
 
 if __name__ == "__main__":
     main()

@@ -11,6 +11,11 @@ Outputs (in ``--out``, default next to nothing: ``./predictions``):
   submission is a protobuf; this is the per-point content it needs);
 - ``<stem>_bev.png``: a bird's-eye view coloured by predicted class.
 
+A panoptic model (``panoptic.enabled``) also writes instances
+(``m3net.data.panoptic_format.write_panoptic_prediction``): the SemanticKITTI ``.label`` gets the
+instance ids in its upper 16 bits, nuScenes adds ``<stem>_panoptic.npz``, Waymo
+``<stem>_instance.npy``, and ``<stem>_bev_instances.png`` shows them.
+
 Examples::
 
     m3net-predict runs/x/checkpoints/best.pt 000000.bin --dataset semantickitti
@@ -89,12 +94,18 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"m3net-predict: error: the model was trained on {run.setup.names}, not {args.dataset!r}", file=sys.stderr)
             return 2
         scan = read_scan_file(args.dataset, args.scan)
-        local = run.predictor.predict_scan(scan)
+        local, instance = run.predictor.predict_scan_panoptic(scan)
         out_dir = Path(args.out)
         out_dir.mkdir(parents=True, exist_ok=True)
         stem = _stem(Path(args.scan))
         label_path = write_official_labels(args.dataset, local, out_dir, stem)
         print(f"{scan.num_points} points -> {label_path}")
+        if instance is not None:
+            from m3net.data.panoptic_format import write_panoptic_prediction
+
+            panoptic_path = write_panoptic_prediction(args.dataset, local, instance, out_dir, stem)
+            if panoptic_path is not None:
+                print(f"{len(np.unique(instance[instance > 0]))} instances -> {panoptic_path}")
         names = run.setup.class_names[args.dataset]
         counts = np.bincount(local, minlength=len(names))
         top = ", ".join(f"{names[i]} {100 * counts[i] / max(len(local), 1):.1f}%" for i in np.argsort(-counts)[:5] if counts[i])
@@ -103,6 +114,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             image = render_bev(scan.points, local, class_palette(names), args.bev_extent, args.bev_resolution)
             png = write_png(out_dir / f"{stem}_bev.png", image)
             print(f"bird's-eye view -> {png}")
+            if instance is not None:
+                from m3net.viz import bev_instance_picture
+
+                picture = bev_instance_picture(scan.points, instance, local, names, args.bev_extent, args.bev_resolution)
+                print(f"instances -> {picture.save(out_dir / f'{stem}_bev_instances.png')}")
     return 0
 
 

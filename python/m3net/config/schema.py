@@ -105,6 +105,8 @@ PER_DATASET: dict[str, Rule] = {
     "data.voxel_size": VOXEL.or_null("the dataset's default"),
     "data.point_range": BOX.or_null("the dataset's default"),
     "data.ground_alignment.sensor_height": number().or_null("the dataset's default"),
+    "panoptic.clustering.bandwidth": POSITIVE.or_null("not set"),
+    "panoptic.clustering.min_points": integer(1).or_null("not set"),
 }
 
 RULES: dict[str, Rule] = {
@@ -145,6 +147,9 @@ RULES: dict[str, Rule] = {
     "loss.cross_entropy": number(0),
     "loss.lovasz": number(0),
     "loss.label_smoothing": number(0, 1, high_open=True),
+    "panoptic.loss_weight": number(0),
+    "panoptic.head.conv_channels": list_of(integer(1), min_length=1).or_null("[C, 64, 32]"),
+    "panoptic.head.hidden_channels": integer(1),
     "optimizer.name": one_of("adamw", "sgd"),
     "optimizer.lr": POSITIVE,
     "optimizer.weight_decay": number(0),

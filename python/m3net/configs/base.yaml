@@ -160,6 +160,27 @@ feature_alignment:
     hidden: null           # output MLP width (1x1 convs c_v -> hidden -> c); null = c
     feature_hw: null       # [h, w]: average-pool the image maps first (memory); null = encoder's size
 
+# Panoptic segmentation (paper Sec. 3.4): an instance head predicts each point's offset to its
+# instance centre (m3net.models.instance), trained with L1 on thing points (thing classes: the label
+# maps' `things`); at inference predicted thing points shifted by their offsets are clustered by
+# mean-shift per scan, and evaluation adds PQ / PQ† / RQ / SQ to the semantic scores.
+panoptic:
+  enabled: false           # build the instance head and train its offset loss
+  loss_weight: 1.0         # weight of the offset L1 term (logged as loss_offset)
+  head:
+    conv_channels: null    # widths of the head's submanifold convs; null = [C, 64, 32] for backbone width C
+    hidden_channels: 32    # point MLP width after concatenating xyz (release: 32)
+  clustering:
+    per_class: false       # false: one mean-shift over all predicted thing points of a scan (the release); true: per predicted class
+    cluster_all: true      # scikit-learn's cluster_all: points beyond every centre's bandwidth join the nearest one
+    # Mean-shift bandwidth in xyz + offset space (m): the release's 1.2 SemanticKITTI and 2.5 nuScenes;
+    # Waymo 1.2 is m3net's choice (64-beam like SemanticKITTI, same object sizes). null = no value.
+    bandwidth: {semantickitti: 1.2, nuscenes: 2.5, waymo: 1.2, semanticposs: null, rellis3d: null,
+                semanticstf: null, synlidar: null, daps3d: null}
+    # Clusters with fewer points are dropped (their points keep the class, instance 0); 1 keeps all, as the release does.
+    min_points: {semantickitti: 50, nuscenes: 20, waymo: 50, semanticposs: null, rellis3d: null,
+                 semanticstf: null, synlidar: null, daps3d: null}
+
 optimizer:
   name: adamw
   lr: 0.002

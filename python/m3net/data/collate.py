@@ -45,6 +45,8 @@ class PointBatch:
         voxel_size: ``[B, 3]`` float64 voxel size of each sample (its dataset's).
         segment: ``[N]`` int64 unified labels (-1 ignore) or None.
         segment_local: ``[N]`` int64 dataset-own labels (-1 ignore) or None.
+        instance: ``[N]`` int64 instance ids (0 = none; unique per sample) or None when a sample
+            has none (unlabelled, or a dataset without instances).
         names: frame ids.
         images: ``[Kt, 3, H, W]`` uint8 camera images at the encoder's input size, or None.
         image_features: ``[Kt, C, h, w]`` fp16 cached image features, or None.
@@ -66,6 +68,7 @@ class PointBatch:
     voxel_size: Tensor
     segment: Tensor | None = None
     segment_local: Tensor | None = None
+    instance: Tensor | None = None
     names: list[str] = field(default_factory=list)
     images: Tensor | None = None
     image_features: Tensor | None = None
@@ -110,6 +113,15 @@ class PointBatch:
         return PointBatch(**pinned)
 
 
+def stack_instances(samples: Sequence[dict]) -> Tensor | None:
+    """``[N]`` instance ids of the batch; samples without any (a dataset without instance labels in a
+    mixed batch) get 0 (no thing point); None when no sample has instance ids."""
+    if all(s.get("instance") is None for s in samples):
+        return None
+    parts = [np.zeros(len(s["coord"]), np.int64) if s.get("instance") is None else s["instance"] for s in samples]
+    return torch.from_numpy(np.concatenate(parts).astype(np.int64, copy=False))
+
+
 def collate_samples(samples: Sequence[dict]) -> PointBatch:
     """Concatenate samples (``coord``, ``input``, ``segment``..., ``domain``, ``voxel_size``, ``name``, ``cameras``)."""
     if not samples:
@@ -132,6 +144,7 @@ def collate_samples(samples: Sequence[dict]) -> PointBatch:
         voxel_size=torch.tensor(np.stack([np.asarray(s["voxel_size"], np.float64) for s in samples])),
         segment=stack_labels("segment"),
         segment_local=stack_labels("segment_local"),
+        instance=stack_instances(samples),
         names=[str(s.get("name", "")) for s in samples],
         **collate_cameras(samples, counts),
     )

@@ -24,6 +24,7 @@ __all__ = [
     "LabelMap",
     "UnifiedLabelSpace",
     "canonical_class_name",
+    "thing_table",
     "load_labelmaps",
     "load_labelmaps_raw",
 ]
@@ -144,6 +145,18 @@ def load_labelmaps(datasets: Optional[Iterable[str]] = None) -> dict[str, LabelM
     """``{dataset: LabelMap}`` for the given datasets (default: every dataset in the YAML)."""
     names = list(datasets) if datasets is not None else list(load_labelmaps_raw())
     return {name: _load_one(name) for name in names}
+
+
+def thing_table(datasets: Sequence[str]) -> np.ndarray:
+    """``[D, C_max]`` bool: row ``d`` marks the thing train ids of ``datasets[d]`` (False beyond its
+    classes), from the label maps' ``things`` lists."""
+    maps = load_labelmaps(datasets)
+    width = max((m.num_classes for m in maps.values()), default=0)
+    table = np.zeros((len(datasets), width), dtype=bool)
+    for d, name in enumerate(datasets):
+        mask = maps[name].thing_mask
+        table[d, : mask.shape[0]] = mask
+    return table
 
 
 # Names that mean the same class in different taxonomies. Everything else is merged only when the

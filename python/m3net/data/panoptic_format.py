@@ -31,6 +31,7 @@ __all__ = [
     "encode_nuscenes_panoptic",
     "encode_semantickitti_panoptic",
     "write_nuscenes_panoptic",
+    "write_panoptic_prediction",
     "write_semantickitti_panoptic",
 ]
 
@@ -126,3 +127,35 @@ def write_nuscenes_panoptic(path: PathLike, semantic, instance, label_map: Label
     path.parent.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(path, data=encode_nuscenes_panoptic(semantic, instance, label_map, space))
     return path
+
+
+def write_panoptic_prediction(dataset: str, semantic, instance, out_dir: PathLike, stem: str) -> Path | None:
+    """A panoptic prediction of one scan in its dataset's file format (``m3net-predict``):
+
+    - SemanticKITTI-style (``DatasetInfo.file_format == "kitti"``): ``<stem>.label`` uint32
+      ``instance << 16 | raw semantic id`` (the semantic-kitti-api panoptic submission);
+    - nuScenes: ``<stem>_panoptic.npz`` (key ``data``, ``challenge index * 1000 + instance``, the
+      devkit's panoptic prediction format);
+    - Waymo (no official panoptic format): ``<stem>_instance.npy`` int32 instance ids per point,
+      next to the ``_segment.npy`` semantic file (m3net's Waymo reader reads ``instance.npy``).
+
+    ``semantic``: train ids of ``dataset``; ``instance``: ids >= 0 (0 = none), unique per scan.
+    Returns None for a dataset whose label map has no thing classes (no panoptic output).
+    """
+    from .datasets.info import dataset_info
+    from .labels import load_labelmaps
+
+    label_map = load_labelmaps([dataset])[dataset]
+    if not label_map.things:
+        return None
+    out_dir = Path(out_dir)
+    fmt = dataset_info(dataset).file_format
+    if fmt == "nuscenes":
+        return write_nuscenes_panoptic(out_dir / f"{stem}_panoptic.npz", semantic, instance, label_map, "challenge")
+    if fmt == "waymo":
+        sem, inst = _check(semantic, instance, label_map.num_classes, 1 << 31, "Waymo instances")
+        path = out_dir / f"{stem}_instance.npy"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.save(path, inst.astype(np.int32))
+        return path
+    return write_semantickitti_panoptic(out_dir / f"{stem}.label", semantic, instance, label_map)

@@ -56,6 +56,8 @@ def scan_to_sample(scan: Any, domain: int, to_unified: np.ndarray | None) -> Sam
         "feat": np.asarray(scan.features, dtype=np.float32).reshape(len(scan.points), -1),
         "segment_local": None if semantic is None else np.asarray(semantic, dtype=np.int64),
         "segment": None,
+        # instance ids (0 = none), only with semantic labels: what the panoptic loss and scores read
+        "instance": None if semantic is None or scan.instance is None else np.asarray(scan.instance, dtype=np.int64),
         "domain": int(domain),
         "name": scan.frame_id or scan.source,
     }

@@ -191,7 +191,10 @@ def mix3d(first: Sample, second: Sample) -> Sample:
         if key == "camera_group":
             continue
         if first.get(key) is not None and second.get(key) is not None:
-            out[key] = np.concatenate([first[key], second[key]], axis=0)
+            other = second[key]
+            if key == "instance":  # keep instance ids unique in the union
+                other = np.where(other > 0, other + (int(first[key].max()) if len(first[key]) else 0), 0)
+            out[key] = np.concatenate([first[key], other], axis=0)
         else:  # labels known for only one of the scans cannot label the union
             out[key] = None
     out["name"] = f"{first['name']}+{second['name']}"

@@ -47,9 +47,51 @@ def _segmentation(cfg: Mapping[str, Any], model: nn.Module) -> LossTerm:
     return SegmentationTerm(cfg["loss"], model.num_classes)
 
 
+class InstanceOffsetTerm(nn.Module):
+    """``panoptic.loss_weight`` x DS-Net's offset L1 (:func:`m3net.models.instance.offset_l1_loss`)
+    on thing points: points with an instance id whose own-dataset label is a thing class of that
+    dataset (``thing_local`` [D, C_max], from the label maps). Each sample's points regress towards
+    their instance's box centre in the batch's (augmented) coordinates; samples without thing
+    points (stuff-only scans, datasets without instance labels in a mixed batch) add nothing."""
+
+    def __init__(self, thing_local: Tensor, weight: float):
+        super().__init__()
+        self.register_buffer("thing_local", torch.as_tensor(thing_local, dtype=torch.bool), persistent=False)
+        self.weight = float(weight)
+
+    def forward(self, batch: Any, out: Any) -> tuple[Tensor, dict[str, Tensor]]:
+        from m3net.models.instance import INSTANCE_OFFSET, offset_l1_loss, offset_targets
+
+        pred = out.extras[INSTANCE_OFFSET]
+        if batch.instance is None or batch.segment_local is None:
+            loss = pred.sum() * 0.0  # no instance labels in this batch: nothing to regress
+            return loss, {"offset": loss.detach()}
+        local = batch.segment_local
+        point_domain = batch.domain.index_select(0, batch.batch)
+        thing = (local >= 0) & self.thing_local[point_domain, local.clamp(min=0)]
+        instance = torch.where(thing & (batch.instance > 0), batch.instance, torch.zeros_like(batch.instance))
+        target = offset_targets(batch.coord.float(), instance, batch.batch)
+        loss = offset_l1_loss(pred, target, batch.batch, batch.batch_size)
+        return self.weight * loss, {"offset": loss.detach()}
+
+
+def _instance_offset(cfg: Mapping[str, Any], model: nn.Module) -> LossTerm | None:
+    section = cfg.get("panoptic") or {}
+    if not section.get("enabled", False):
+        return None
+    heads = getattr(model, "aux_heads", {})
+    if "instance" not in heads:
+        raise ValueError("panoptic.enabled but the model has no instance head (AUX_HEADS['instance'])")
+    from m3net.data.labels import thing_table
+
+    return InstanceOffsetTerm(torch.from_numpy(thing_table(list(cfg["data"]["datasets"]))),
+                              float(section.get("loss_weight", 1.0)))
+
+
 # name -> builder(cfg, model) returning the term, or None when the config does not enable it.
 LOSS_TERMS: dict[str, Callable[[Mapping[str, Any], nn.Module], LossTerm | None]] = {
     "segmentation": _segmentation,
+    "instance_offset": _instance_offset,
 }
 
 

@@ -4,6 +4,11 @@ Predictions come from the shared :class:`~m3net.engine.inference.Predictor` (vox
 back to every input point, TTA probabilities averaged, unified ids translated to each dataset's own
 train ids) and are scored against each dataset's own labels, so every dataset gets its official
 confusion matrix, mIoU, mAcc and per-class IoU.
+
+When the predictor is panoptic (the model has an instance head) and a dataset's validation scans
+carry instance ids, the same pass also scores PQ / PQ† / SQ / RQ (per class, things / stuff) with
+:class:`~m3net.metrics.PanopticEvaluator` by that dataset's official rules (its label map's things
+and ``min_inst_points``); they land in ``SegmentationScores.panoptic``.
 """
 from __future__ import annotations
 
@@ -15,7 +20,8 @@ from torch.utils.data import DataLoader
 
 from m3net.data.collate import collate_samples
 from m3net.data.sampler import JointDataset, SequentialEvalSampler
-from m3net.metrics import ConfusionMatrix, SegmentationScores, official_absent_policy
+from m3net.data.labels import load_labelmaps
+from m3net.metrics import ConfusionMatrix, PanopticEvaluator, SegmentationScores, official_absent_policy
 
 from .inference import Predictor
 
@@ -67,10 +73,24 @@ class Evaluator:
 
     def confusion_matrices(self, progress: Callable[[Iterable, str, int], Iterable] | None = None) -> dict[str, ConfusionMatrix]:
         """One all-reduced confusion matrix per dataset (in the dataset's own train ids)."""
+        return self.accumulate(progress)[0]
+
+    def accumulate(self, progress: Callable[[Iterable, str, int], Iterable] | None = None
+                   ) -> tuple[dict[str, ConfusionMatrix], dict[str, PanopticEvaluator]]:
+        """One pass over the validation scans: all-reduced confusion matrices per dataset, and
+        panoptic statistics per dataset when the predictor is panoptic and the scans have instances."""
         matrices: dict[str, ConfusionMatrix] = {}
+        panoptic: dict[str, PanopticEvaluator] = {}
+        device = self.predictor.device
         with self.predictor.evaluating():
             for domain, spec in enumerate(self.dataset.domains):
-                matrix = ConfusionMatrix(len(self.class_names[spec.name]), device=self.predictor.device)
+                matrix = ConfusionMatrix(len(self.class_names[spec.name]), device=device)
+                pq = None
+                if self.predictor.panoptic:
+                    label_map = load_labelmaps([spec.name])[spec.name]
+                    if label_map.things:
+                        pq = PanopticEvaluator.from_label_map(label_map, device=device)
+                seen_instances = False
                 loader = self._loader(domain)
                 batches = progress(loader, f"eval {spec.name}", len(loader)) if progress else loader
                 for batch in batches:
@@ -78,15 +98,35 @@ class Evaluator:
                         continue  # unlabelled split
                     predicted = self.predictor.predict_batch(batch)
                     matrix.update(predicted.local, batch.segment_local)
+                    if pq is not None and batch.instance is not None and predicted.instance is not None:
+                        gt_sem = batch.segment_local.to(device)
+                        thing = (gt_sem >= 0) & self.predictor.thing_local[domain, gt_sem.clamp(min=0)]
+                        gt_inst = torch.where(thing, batch.instance.to(device), 0)
+                        pq.update(predicted.local, predicted.instance, gt_sem, gt_inst, batch.batch.to(device))
+                        seen_instances = True
                 matrix.all_reduce()
                 matrices[spec.name] = matrix
-        return matrices
+                if pq is not None:
+                    # every rank must take part in the all-reduce, whether its shard had instances or not
+                    flag = torch.tensor([int(seen_instances)], device=device)
+                    import torch.distributed as dist
+
+                    if dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
+                        dist.all_reduce(flag)
+                    pq.all_reduce()
+                    if int(flag.item()) > 0:
+                        panoptic[spec.name] = pq
+        return matrices, panoptic
 
     def evaluate(self, progress=None) -> tuple[dict[str, SegmentationScores], float]:
-        """Per-dataset scores and the wall time (seconds)."""
+        """Per-dataset scores (with ``.panoptic`` where scored) and the wall time (seconds)."""
         start = time.perf_counter()
         scores = {}
-        for name, matrix in self.confusion_matrices(progress).items():
+        matrices, panoptic = self.accumulate(progress)
+        for name, matrix in matrices.items():
             policy = official_absent_policy(name) if self.absent_policy == "official" else self.absent_policy
             scores[name] = matrix.scores(self.class_names[name], policy)
+            if name in panoptic:
+                # both official tools count a class absent from the whole evaluation as 0
+                scores[name].panoptic = panoptic[name].compute("exclude" if self.absent_policy == "exclude" else "zero")
         return scores, time.perf_counter() - start

@@ -144,7 +144,11 @@ class TensorBoardHook(Hook):
         if self.writer is None:
             return
         for name, s in scores.items():
-            for metric, value in (("mIoU", s.miou), ("mAcc", s.macc), ("allAcc", s.overall_acc)):
+            metrics = [("mIoU", s.miou), ("mAcc", s.macc), ("allAcc", s.overall_acc)]
+            if getattr(s, "panoptic", None) is not None:
+                p = s.panoptic
+                metrics += [("PQ", p.pq), ("PQ_dagger", p.pq_dagger), ("SQ", p.sq), ("RQ", p.rq)]
+            for metric, value in metrics:
                 if not math.isnan(value):
                     self.writer.add_scalar(f"val/{name}/{metric}", value, trainer.global_step)
         self.writer.flush()

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Mapping, Sequence
+from typing import Any, Mapping, Sequence
 
 import torch
 from torch import Tensor
@@ -97,11 +97,13 @@ class SegmentationScores:
     num_points: int
     absent_policy: str
     present: list[bool] = field(default_factory=list)
+    panoptic: Any = None  # the dataset's m3net.metrics.PanopticScores when the model is panoptic
 
     def to_dict(self) -> dict:
         def clean(v: float) -> float | None:
             return None if math.isnan(v) else float(v)
 
+        extra = {} if self.panoptic is None else {"panoptic": self.panoptic.to_dict()}
         return {
             "mIoU": clean(self.miou),
             "mAcc": clean(self.macc),
@@ -112,6 +114,7 @@ class SegmentationScores:
                 name: {"IoU": clean(i), "Acc": clean(a), "present": p}
                 for name, i, a, p in zip(self.class_names, self.iou, self.acc, self.present)
             },
+            **extra,
         }
 
 
@@ -164,7 +167,18 @@ def _pct(value: float) -> str:
 
 
 def format_scores_table(scores: dict[str, SegmentationScores], per_class: bool = True) -> str:
-    """A plain-text table: one summary line per dataset, then (optionally) per-class IoU columns."""
+    """A plain-text table: one summary line per dataset, then (optionally) per-class IoU columns;
+    then the panoptic tables (PQ / PQ† / SQ / RQ, things / stuff) of the datasets that have them."""
+    semantic = _format_semantic_table(scores, per_class)
+    panoptic = {name: s.panoptic for name, s in scores.items() if s.panoptic is not None}
+    if not panoptic:
+        return semantic
+    from .panoptic import format_panoptic_table
+
+    return f"{semantic}\n\npanoptic (%)\n{format_panoptic_table(panoptic, per_class=per_class)}"
+
+
+def _format_semantic_table(scores: dict[str, SegmentationScores], per_class: bool) -> str:
     lines = [f"{'dataset':<16} {'mIoU':>6} {'mAcc':>6} {'allAcc':>7} {'points':>10}"]
     for name, s in scores.items():
         lines.append(f"{name:<16} {_pct(s.miou):>6} {_pct(s.macc):>6} {_pct(s.overall_acc):>7} {s.num_points:>10d}")

@@ -7,6 +7,7 @@ from .build import BACKBONES, build_backbone, build_model, build_norm_layer
 from .decoupled_norm import DecoupledBatchNorm, decoupled_norm_layer
 from .point_mlp import PointMLP
 from .segmentor import SegmentationOutput, Segmentor, mask_logits, voxel_majority_labels
+from . import instance as _instance  # noqa: F401  (registers AUX_HEADS["instance"])
 
 __all__ = [
     "BACKBONES",

@@ -39,6 +39,8 @@ from m3net.sparse import SparseBatchNorm, SparseReLU, SparseTensor, SubMConv3d
 __all__ = [
     "CLUSTERING_DEFAULTS",
     "ClusteringParams",
+    "INSTANCE_OFFSET",
+    "InstanceAuxHead",
     "InstanceHead",
     "OffsetTargets",
     "clustering_params",
@@ -135,6 +137,88 @@ class InstanceHead(nn.Module):
         hidden = self.point_linear(torch.cat([point_feats, coord.to(point_feats.dtype)], dim=1))
         hidden = self.point_norm(_PointFeatures(hidden, domain)).feats
         return self.offset(torch.relu(hidden))
+
+
+INSTANCE_OFFSET = "instance_offset"  # the key of the predicted offsets [N, 3] in SegmentationOutput.extras
+
+
+class InstanceAuxHead(nn.Module):
+    """The segmentor's auxiliary head ``AUX_HEADS["instance"]``: :class:`InstanceHead` on the
+    backbone's stride-1 features, relative to the batch's point coordinates; its offsets land in
+    ``out.extras[INSTANCE_OFFSET]``. It also carries the run's clustering settings (plain
+    attributes, not in the ``state_dict``: they come from the config the model is built from, so
+    ``m3net-eval RUN panoptic.clustering.bandwidth.nuscenes=2.0`` changes them).
+
+    Args:
+        head: the offset network.
+        clustering: one :class:`ClusteringParams` per dataset, in domain order.
+        per_class: cluster each predicted thing class separately (the release: False).
+        cluster_all: mean-shift's ``cluster_all``.
+    """
+
+    def __init__(self, head: InstanceHead, clustering: Sequence[ClusteringParams], per_class: bool = False,
+                 cluster_all: bool = True):
+        super().__init__()
+        self.head = head
+        self.clustering = tuple(clustering)
+        self.per_class = bool(per_class)
+        self.cluster_all = bool(cluster_all)
+
+    def forward(self, features: SparseTensor, batch: Any, out: Any) -> dict[str, Tensor]:
+        return {INSTANCE_OFFSET: self.head(features, out.point2voxel, batch.coord)}
+
+    def sample_params(self, sample_domain: Tensor) -> tuple[Tensor, Tensor]:
+        """Per-sample ``(bandwidth [B] float64, min_points [B] int64)`` of samples of domains ``sample_domain``."""
+        device = sample_domain.device
+        bw = torch.tensor([p.bandwidth for p in self.clustering], dtype=torch.float64, device=device)
+        mp = torch.tensor([p.min_points for p in self.clustering], dtype=torch.long, device=device)
+        return bw.index_select(0, sample_domain), mp.index_select(0, sample_domain)
+
+
+def _per_dataset_value(section: Mapping[str, Any], key: str, dataset: str) -> Any:
+    value = section.get(key)
+    return value.get(dataset) if isinstance(value, Mapping) else value
+
+
+def build_instance_aux_head(ctx: Any) -> InstanceAuxHead | None:
+    """``AUX_HEADS["instance"]``: built when the config's ``panoptic.enabled`` is true."""
+    section = ctx.section("panoptic")
+    if not section.get("enabled", False):
+        return None
+    if not ctx.dataset_names:
+        raise ValueError("panoptic.enabled needs the run's dataset names (build_model(..., dataset_names=...))")
+    clustering_cfg = section.get("clustering") or {}
+    params = []
+    for name in ctx.dataset_names:
+        default = CLUSTERING_DEFAULTS.get(name)
+        bandwidth = _per_dataset_value(clustering_cfg, "bandwidth", name)
+        min_points = _per_dataset_value(clustering_cfg, "min_points", name)
+        if bandwidth is None:
+            bandwidth = default.bandwidth if default else None
+        if min_points is None:
+            min_points = default.min_points if default else None
+        if bandwidth is None or min_points is None:
+            raise ValueError(f"panoptic.clustering.bandwidth / min_points: no value for dataset {name!r} "
+                             f"(set panoptic.clustering.bandwidth.{name} and panoptic.clustering.min_points.{name})")
+        if not float(bandwidth) > 0 or int(min_points) < 1:
+            raise ValueError(f"panoptic.clustering for {name!r}: bandwidth must be > 0 and min_points >= 1, "
+                             f"got {bandwidth} and {min_points}")
+        params.append(ClusteringParams(float(bandwidth), int(min_points)))
+    head_cfg = section.get("head") or {}
+    conv = head_cfg.get("conv_channels")
+    head = InstanceHead(ctx.in_channels, None if conv is None else [int(c) for c in conv],
+                        int(head_cfg.get("hidden_channels", 32)), norm_layer=ctx.norm_layer)
+    return InstanceAuxHead(head, params, per_class=bool(clustering_cfg.get("per_class", False)),
+                           cluster_all=bool(clustering_cfg.get("cluster_all", True)))
+
+
+def _register() -> None:
+    from .heads import AUX_HEADS
+
+    AUX_HEADS.setdefault("instance", build_instance_aux_head)
+
+
+_register()
 
 
 @dataclass

@@ -125,7 +125,7 @@ class WaymoDataset(ScanDataset):
             inst_path = frame_dir / "instance.npy"
             if inst_path.is_file():
                 raw_inst = _per_point(inst_path, load_npy(inst_path, "instance.npy", kinds="iu"), n)
-                instance = compact_instances(semantic, raw_inst.astype(np.int64), np.ones(self.label_map.num_classes, dtype=bool))
+                instance = compact_instances(semantic, raw_inst.astype(np.int64), self.label_map.thing_mask)
         pose_path = frame_dir / "pose.npy"
         meta = {"segment": frame_dir.parent.name, "timestamp": frame_dir.name}
         if pose_path.is_file():

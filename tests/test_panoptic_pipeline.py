@@ -132,7 +132,8 @@ def test_mix3d_keeps_instance_ids_unique_and_collate_fills_missing_ones():
 
 class IdealModel(nn.Module):
     """A stand-in segmentor that knows the answer: logits = the batch's unified labels, offsets =
-    the true box-centre offsets *in the coordinates it is given* (so TTA views see their own frame)."""
+    the true box-centre offsets *in the coordinates it is given* (so TTA views see their own frame).
+    Not a trained model: a test oracle."""
 
     def __init__(self, num_classes: int, head: InstanceAuxHead, thing_local: torch.Tensor):
         super().__init__()
@@ -149,14 +150,19 @@ class IdealModel(nn.Module):
         thing = (local >= 0) & self.thing_local[batch.domain[batch.batch], local.clamp(min=0)]
         inst = torch.where(thing, batch.instance, 0)
         offset = offset_targets(batch.coord, inst, batch.batch).offset
+        # thing points without an instance id (the synthetic nuScenes has unlabelled barriers): one
+        # far-away cluster, so that they form one segment as in the ground truth
+        alone = thing & (inst == 0)
+        offset[alone] = torch.tensor([1000.0, 1000.0, 0.0]) - batch.coord[alone]
         return SegmentationOutput(logits, torch.arange(n), torch.zeros(n, 4, dtype=torch.int32),
                                   batch.domain[batch.batch], extras={INSTANCE_OFFSET: offset})
 
 
-def _ideal_predictor(cfg, setup, tta=None):
+def _ideal_predictor(cfg, setup, tta=None, clustering=None):
     from m3net.engine.inference import Predictor
 
-    head = InstanceAuxHead(InstanceHead(8), [ClusteringParams(1.2, 50), ClusteringParams(2.5, 20), ClusteringParams(1.2, 50)])
+    clustering = clustering or [ClusteringParams(1.2, 50), ClusteringParams(2.5, 20), ClusteringParams(1.2, 50)]
+    head = InstanceAuxHead(InstanceHead(8), clustering)
     model = IdealModel(len(setup.unified_names), head, torch.from_numpy(thing_table(setup.names)))
     return Predictor(model, setup, torch.device("cpu"), tta)
 
@@ -189,15 +195,17 @@ def test_predictor_panoptic_output_and_tta_offsets():
 
 
 def test_evaluator_reports_panoptic_tables(tiny_overrides):
-    """Perfect predictions on the tiny synthetic benchmark: stuff PQ 1, thing SQ ~1, and the table
-    printed by m3net-eval / the trainer carries PQ / PQ† / SQ / RQ per dataset and class."""
+    """Perfect predictions on the tiny synthetic benchmark -- exact labels, exact offsets (every
+    instance collapses onto its centre) and a bandwidth far below the distance between centres --
+    score PQ = SQ = RQ = 1 on every present class; the table printed by m3net-eval / the trainer
+    carries PQ / PQ† / SQ / RQ per dataset and class."""
     from m3net.engine.data_setup import build_data_setup
     from m3net.engine.evaluator import Evaluator
     from m3net.metrics import format_scores_table
 
     cfg = load_config("quickstart-panoptic", tiny_overrides)
     setup = build_data_setup(cfg, log=lambda m: None)
-    predictor = _ideal_predictor(cfg, setup)
+    predictor = _ideal_predictor(cfg, setup, clustering=[ClusteringParams(0.05, 1)] * 3)
     evaluator = Evaluator(predictor, setup.joint_dataset("val", train=False, max_scans=1))
     scores, _ = evaluator.evaluate()
     assert set(scores) == set(NAMES)
@@ -207,11 +215,12 @@ def test_evaluator_reports_panoptic_tables(tiny_overrides):
         present = np.array(p.present)
         things = np.array(p.things)
         assert things.sum() == len(MAPS[name].things)
-        stuff = present & ~things
-        assert stuff.any() and np.allclose(np.array(p.class_pq)[stuff], 1.0)
-        seen = present & things & (np.array(p.tp) > 0)
-        assert seen.any() and np.all(np.array(p.class_sq)[seen] > 0.9)
-        assert s.miou == pytest.approx(1.0)  # nothing mispredicted semantically
+        assert (present & ~things).any() and (present & things).any()
+        for values in (p.class_pq, p.class_sq, p.class_rq):
+            assert np.allclose(np.array(values)[present], 1.0)
+        assert sum(p.fp) == sum(p.fn) == 0
+        iou = np.array(s.iou)
+        assert np.allclose(iou[~np.isnan(iou)], 1.0)  # nothing mispredicted semantically
         assert json.loads(json.dumps(s.to_dict()))["panoptic"]["PQ"] == pytest.approx(p.pq)
     table = format_scores_table(scores)
     assert "PQ†" in table and "[nuscenes] per class" in table and "mIoU" in table
@@ -274,8 +283,9 @@ def test_predict_writes_panoptic_files_that_the_readers_read(panoptic_run, tmp_p
     back = SemanticKITTIDataset(tmp_path / "kitti", "val")[0]
     np.testing.assert_array_equal(back.semantic, local)
     np.testing.assert_array_equal(back.instance > 0, instance > 0)
-    if (instance > 0).any():
-        assert adjusted_rand_score(back.instance, instance) == 1.0
+    has = instance > 0
+    if has.any():  # the reader keys instances by (class, id): class-agnostic clusters may split by class
+        assert adjusted_rand_score(back.instance[has], local[has] * 65536 + instance[has]) == 1.0
 
     nus = run.setup.reader("nuscenes", "val")[0]
     local_n, instance_n = run.predictor.predict_scan_panoptic(nus)

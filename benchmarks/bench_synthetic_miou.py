@@ -1,6 +1,7 @@
 """A short training run per preset on the SYNTHETIC three-sensor benchmark: per-dataset val mIoU,
 step time and peak GPU memory, side by side (default: MinkUNet ``m3net-data`` vs PTv2+
-``m3net-data-ptv2``, the same schedule, data and batch).
+``m3net-data-ptv2``, the same schedule, data and batch). Panoptic presets (``--presets
+m3net-panoptic``) add PQ / PQ_things / RQ / SQ per dataset.
 
 The scans are the procedurally generated stand-in (``m3net-synth``), generated on first use; the
 mIoU says how the backbones compare on it, nothing about real-data accuracy. Extra ``key=value``
@@ -74,13 +75,17 @@ def main() -> None:
             "peak_gpu_gib": torch.cuda.max_memory_allocated(trainer.device) / 2**30 if trainer.device.type == "cuda" else None,
             "mean_mIoU": final["mean_mIoU"],
             **{f"mIoU_{name}": scores["mIoU"] for name, scores in final["datasets"].items()},
+            # panoptic presets (panoptic.enabled): PQ / PQ_things / RQ / SQ per dataset
+            **{f"{m}_{name}": scores["panoptic"][key] for name, scores in final["datasets"].items() if "panoptic" in scores
+               for m, key in (("PQ", "PQ"), ("PQth", "PQ_things"), ("RQ", "RQ"), ("SQ", "SQ"))},
         }
         rows.append(row)
         print(json.dumps(row), flush=True)
     shutil.rmtree(workdir, ignore_errors=True)
     print("\nSYNTHETIC benchmark (procedural stand-in data), validation mIoU (%) after the same schedule:")
     keys = sorted({k for r in rows for k in r if k.startswith("mIoU_")})
-    print("preset".ljust(18), "median step s", "peak GiB", "mean", *[k[5:] for k in keys])
+    keys += sorted({k for r in rows for k in r if k.split("_")[0] in ("PQ", "PQth", "RQ", "SQ")})
+    print("preset".ljust(18), "median step s", "peak GiB", "mean", *[k.removeprefix("mIoU_") for k in keys])
     for r in rows:
         peak = "-" if r["peak_gpu_gib"] is None else f"{r['peak_gpu_gib']:.2f}"
         pct = lambda v: "-" if v is None else f"{100 * v:.1f}"  # noqa: E731 (the records hold fractions)

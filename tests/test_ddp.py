@@ -1,6 +1,7 @@
 """Multi-process data parallel training on CPU: 2 gloo processes (torch.multiprocessing and torchrun)."""
 from __future__ import annotations
 
+import json
 import os
 import socket
 import subprocess
@@ -84,3 +85,19 @@ def test_torchrun_cli(ddp_overrides, tmp_path):
     assert (runs[0] / "metrics.json").is_file() and (runs[0] / "checkpoints" / "last.pt").is_file()
     assert "world size 2" in (runs[0] / "train.log").read_text()
     assert result.stdout.count("run folder:") == 1  # rank 0 only
+
+
+def test_panoptic_training_and_evaluation_under_ddp(ddp_overrides, tmp_path):
+    """The instance head and its offset loss under DDP (weights stay equal across ranks), and the
+    panoptic statistics all-reduced at evaluation (1 val scan per dataset: rank 1's shard is empty)."""
+    overrides = ddp_overrides + [f"experiment.output_dir={tmp_path / 'runs'}", "panoptic.enabled=true",
+                                 "panoptic.clustering.min_points={semantickitti: 5, nuscenes: 5, waymo: 5}"]
+    mp.spawn(_worker, args=(2, _free_port(), overrides, str(tmp_path)), nprocs=2, join=True)
+    ranks = [torch.load(tmp_path / f"rank{r}.pt", weights_only=True) for r in range(2)]
+    head_keys = [k for k in ranks[0]["model"] if k.startswith("aux_heads.instance.")]
+    assert head_keys
+    for key, value in ranks[0]["model"].items():
+        assert torch.equal(value, ranks[1]["model"][key]), key
+    metrics = json.loads((Path(ranks[0]["run_dir"]) / "metrics.json").read_text())
+    for name, scores in metrics["final"]["datasets"].items():
+        assert 0.0 <= scores["panoptic"]["PQ"] <= 1.0, name

@@ -5,6 +5,8 @@ Examples::
     m3net-eval runs/quickstart-20250101-120000
     m3net-eval runs/x/checkpoints/last.pt --tta --json scores.json
     m3net-eval runs/x data.roots.nuscenes=/data/nuscenes data.val_split=val
+    m3net-eval runs/x --corruptions all --baseline runs/single-semantickitti-...   # mCE / mRR, radar PNG
+    m3net-eval runs/x --corruptions fog,snow --severities 1,3
 """
 from __future__ import annotations
 
@@ -28,6 +30,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--device", default=None, help="cpu | cuda | auto (default: the run's experiment.device)")
     parser.add_argument("--json", default=None, metavar="PATH", help="also write the scores as JSON")
     parser.add_argument("--no-per-class", action="store_true", help="only the per-dataset summary table")
+    robust = parser.add_argument_group("robustness (m3net.engine.robustness)")
+    robust.add_argument("--corruptions", default=None, metavar="all|fog,snow,...",
+                        help="evaluate under the Robo3D corruptions (on the fly) instead: per-corruption table, mCE, mRR, radar PNG")
+    robust.add_argument("--severities", default=None, metavar="1,2,3", help="severities (1-3 or light,moderate,heavy; default all)")
+    robust.add_argument("--baseline", default=None, metavar="RUN", help="the CE baseline run, evaluated on the same corrupted data")
+    robust.add_argument("--corruption-seed", type=int, default=0, help="seed of the corruptions (default 0)")
     return parser
 
 
@@ -40,6 +48,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         from m3net.metrics import format_scores_table
 
         overrides = list(args.overrides) + (["eval.tta.enabled=true"] if args.tta else [])
+        if args.corruptions:
+            from m3net.engine.robustness import run_robustness
+
+            out = run_robustness(args.run, args.corruptions, args.severities, args.baseline, overrides, args.device,
+                                 args.split, args.corruption_seed)
+            print("\n\n".join(out["tables"].values()))
+            print("wrote " + ", ".join(str(p) for p in out["files"]))
+            if args.json:
+                with open(args.json, "w") as handle:
+                    json.dump(json.load(open(out["files"][0])), handle, indent=2)
+            return 0
         run = load_run(args.run, overrides, device=args.device)
         evaluator = run.evaluator(args.split)
         scores, seconds = evaluator.evaluate()

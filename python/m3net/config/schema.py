@@ -168,7 +168,23 @@ RULES: dict[str, Rule] = {
     "eval.absent_classes": one_of("official", "exclude", "zero"),
     "eval.tta.scales": list_of(POSITIVE, min_length=1),
     "eval.tta.flips": list_of(FLIP, min_length=1),
+    # transfer fine-tuning (m3net.engine.transfer, m3net.data.budgets)
+    "model.init": STRING.or_null("random initialisation"),
+    "data.label_budget": Rule("full, half, a percentage such as 10% or 1%, or a fraction in (0, 1]", lambda v: _budget_ok(v)),
+    "data.label_budget_seed": integer(0),
+    "transfer.bn_init": STRING,
+    "transfer.head_init": one_of("by_name", "fresh"),
 }
+
+
+def _budget_ok(value: Any) -> bool:
+    from m3net.data.budgets import budget_fraction
+
+    try:
+        budget_fraction(value)
+    except ValueError:
+        return False
+    return True
 
 
 def _type_rule(default: Any) -> Rule | None:

@@ -53,6 +53,11 @@ data:
   max_points: null         # cap on points per training scan (random subsample); null = all
   num_workers: 2
   eval_max_scans: null     # evaluate on the first K validation scans of each dataset; null = all
+  # Share of each dataset's labelled training frames a run keeps (transfer fine-tuning budgets):
+  # full | half | 10% | 1% | any P% or fraction in (0, 1]. Seeded, stratified by sequence; the
+  # list is written to <run>/label_budget/ (rule: m3net.data.budgets).
+  label_budget: full
+  label_budget_seed: 0
 
 augment:
   rotate_z: {enabled: true, p: 0.5, range: [-3.141592653589793, 3.141592653589793]}
@@ -62,6 +67,9 @@ augment:
   mix3d: {enabled: false, p: 0.5}          # union of two scans of the same dataset
 
 model:
+  # Initialise from a trained m3net run folder or checkpoint (transfer fine-tuning; weights only,
+  # shape-checked; see the transfer section); null = random initialisation.
+  init: null
   backbone:
     name: minkunet         # minkunet | point_mlp | ptv2
     in_channels: 4
@@ -159,6 +167,11 @@ feature_alignment:
     reduction: 4           # pooled-branch MLPs: c_v -> c_v / reduction -> c_v
     hidden: null           # output MLP width (1x1 convs c_v -> hidden -> c); null = c
     feature_hw: null       # [h, w]: average-pool the image maps first (memory); null = encoder's size
+
+# How model.init maps a checkpoint onto a model with other datasets (m3net.engine.transfer).
+transfer:
+  bn_init: mean            # decoupled-BN domain of a dataset the checkpoint lacks: mean (of its domains) | <dataset> (copy that one)
+  head_init: by_name       # by_name: classes whose unified name the checkpoint knows keep its classifier rows | fresh
 
 optimizer:
   name: adamw

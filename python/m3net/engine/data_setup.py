@@ -17,6 +17,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 import torch
 
+from m3net.data.budgets import budget_fraction, reader_budget
 from m3net.data.datasets import dataset_info
 from m3net.data.sampler import DomainSpec, JointDataset
 from m3net.data.transforms import build_transforms
@@ -62,18 +63,25 @@ def _per_dataset(section: Any, name: str) -> Any:
 
 
 SYNTHETIC_DATASETS = ("semantickitti", "nuscenes", "waymo")
+# Transfer-learning targets with a synthetic sensor (LiDAR only), generated in their own folder
+# ``<synthetic root>-transfer`` so the three-sensor benchmark folders stay as they are.
+SYNTHETIC_TRANSFER_DATASETS = ("semanticposs", "synlidar")
 
 
-def synthetic_root(data_cfg: Mapping[str, Any]) -> Path:
+def synthetic_root(data_cfg: Mapping[str, Any], transfer: bool = False) -> Path:
     """The folder of the synthetic benchmark this config asks for.
 
     ``<data.synthetic.root>/train<N>-val<M>-seed<S>[-img]`` (``$M3NET_SYNTHETIC_ROOT`` replaces the
     base folder): one folder per generation setting, so changing scan counts never mixes data.
+    ``transfer=True``: the folder of the synthetic transfer sensors (``...-transfer``, no images).
     """
     syn = data_cfg["synthetic"]
     base = Path(os.environ.get("M3NET_SYNTHETIC_ROOT") or syn["root"]).expanduser()
+    stem = f"train{int(syn['num_train'])}-val{int(syn['num_val'])}-seed{int(syn['seed'])}"
+    if transfer:
+        return base / f"{stem}-transfer"
     images = "-img" if syn.get("with_images", False) else ""
-    return base / f"train{int(syn['num_train'])}-val{int(syn['num_val'])}-seed{int(syn['seed'])}{images}"
+    return base / f"{stem}{images}"
 
 
 def ensure_synthetic_data(data_cfg: Mapping[str, Any], datasets: Sequence[str], log=print) -> Path:
@@ -81,15 +89,27 @@ def ensure_synthetic_data(data_cfg: Mapping[str, Any], datasets: Sequence[str], 
 
     The three synthetic sensors are always generated together, in a temporary folder renamed into
     place at the end: an interrupted generation never leaves a half-written benchmark behind, and
-    ``synthetic_meta.json`` (written last by the generator) marks a complete one.
+    ``synthetic_meta.json`` (written last by the generator) marks a complete one. The transfer
+    sensors (SemanticPOSS, SynLiDAR) are generated the same way, together, in
+    ``synthetic_root(data_cfg, transfer=True)``. Returns the three-sensor folder (or the transfer
+    folder when only transfer datasets are asked for).
     """
-    unsupported = sorted(set(datasets) - set(SYNTHETIC_DATASETS))
+    unsupported = sorted(set(datasets) - set(SYNTHETIC_DATASETS) - set(SYNTHETIC_TRANSFER_DATASETS))
     if unsupported:
         raise DatasetRootError(
             f"no synthetic generator for {unsupported}: set data.roots.<dataset>=/path/to/dataset "
-            f"(synthetic data exists for {', '.join(SYNTHETIC_DATASETS)})"
+            f"(synthetic data exists for {', '.join(SYNTHETIC_DATASETS + SYNTHETIC_TRANSFER_DATASETS)})"
         )
-    root = synthetic_root(data_cfg)
+    result = None
+    if set(datasets) & set(SYNTHETIC_TRANSFER_DATASETS):
+        result = _ensure_group(data_cfg, SYNTHETIC_TRANSFER_DATASETS, synthetic_root(data_cfg, transfer=True), False, log)
+    if set(datasets) & set(SYNTHETIC_DATASETS) or result is None:
+        syn = data_cfg["synthetic"]
+        result = _ensure_group(data_cfg, SYNTHETIC_DATASETS, synthetic_root(data_cfg), bool(syn.get("with_images", False)), log)
+    return result
+
+
+def _ensure_group(data_cfg: Mapping[str, Any], group: Sequence[str], root: Path, with_images: bool, log) -> Path:
     if (root / "synthetic_meta.json").is_file():
         return root
     syn = data_cfg["synthetic"]
@@ -100,13 +120,14 @@ def ensure_synthetic_data(data_cfg: Mapping[str, Any], datasets: Sequence[str], 
         )
     from m3net.data.synthetic import generate
 
-    log(f"generating the synthetic benchmark ({syn['num_train']} train + {syn['num_val']} val scans per sensor) in {root}")
+    log(f"generating the synthetic benchmark {', '.join(group)} ({syn['num_train']} train + {syn['num_val']} val scans "
+        f"per sensor) in {root}")
     start = time.perf_counter()
     root.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{root.name}.", dir=root.parent))
     try:
-        generate(staging, datasets=SYNTHETIC_DATASETS, num_train=int(syn["num_train"]), num_val=int(syn["num_val"]),
-                 seed=int(syn["seed"]), with_images=bool(syn.get("with_images", False)))
+        generate(staging, datasets=tuple(group), num_train=int(syn["num_train"]), num_val=int(syn["num_val"]),
+                 seed=int(syn["seed"]), with_images=with_images)
         try:
             os.replace(staging, root)
         except OSError:  # someone else finished first (or left an incomplete folder)
@@ -123,7 +144,7 @@ def ensure_synthetic_data(data_cfg: Mapping[str, Any], datasets: Sequence[str], 
 def _dataset_root(data_cfg: Mapping[str, Any], name: str, check: bool = True) -> tuple[Path, bool]:
     configured = (data_cfg.get("roots") or {}).get(name)
     if configured is None:
-        return synthetic_root(data_cfg) / name, True
+        return synthetic_root(data_cfg, transfer=name in SYNTHETIC_TRANSFER_DATASETS) / name, True
     root = Path(str(configured)).expanduser()
     if check and not root.is_dir():
         raise DatasetRootError(f"data.roots.{name} = {configured!r}: directory does not exist")
@@ -165,6 +186,10 @@ class DataSetup:
     to_unified: dict[str, np.ndarray]
     class_names: dict[str, list[str]]
     label_space: Any = field(default=None, repr=False)
+    label_budget: Any = "full"  # data.label_budget: the share of labelled training frames (m3net.data.budgets)
+    label_budget_seed: int = 0
+    # (dataset, split) -> (kept frame names, frames in the split) of every budgeted training reader
+    budget_lists: dict[tuple[str, str], tuple[list[str], int]] = field(default_factory=dict, repr=False)
     _readers: dict[tuple[str, str], Any] = field(default_factory=dict, repr=False)
 
     def reader(self, name: str, split: str) -> Any:
@@ -186,6 +211,10 @@ class DataSetup:
             if train and reader is not None and len(reader) == 0:
                 raise DatasetRootError(f"dataset {name!r} has no scans in split {split!r} under {self.roots[name]}; "
                                        f"expected layout: {dataset_info(name).layout}")
+            if train and reader is not None and budget_fraction(self.label_budget) < 1.0:
+                indices, kept = reader_budget(name, reader, self.label_budget, self.label_budget_seed)
+                self.budget_lists[(name, split)] = (kept, len(reader))
+                reader = torch.utils.data.Subset(reader, indices)
             if reader is not None and max_scans is not None and len(reader) > max_scans:
                 reader = torch.utils.data.Subset(reader, range(int(max_scans)))
             transform = build_transforms(
@@ -198,6 +227,14 @@ class DataSetup:
             )
             domains.append(DomainSpec(name, reader, transform, self.voxel_sizes[name], self.to_unified[name]))
         return JointDataset(domains, self.feature_keys, mix3d_p=mix3d_p if train else 0.0)
+
+    def write_budget_lists(self, folder: Path) -> list[Path]:
+        """``<folder>/label_budget/<dataset>-<split>.txt`` for every budgeted training reader."""
+        from m3net.data.budgets import write_budget_list
+
+        return [write_budget_list(Path(folder) / "label_budget" / f"{name}-{split}.txt", name, split, self.label_budget,
+                                  self.label_budget_seed, kept, total)
+                for (name, split), (kept, total) in self.budget_lists.items()]
 
     def unified_to_local(self) -> torch.Tensor:
         """``[D, K]`` int64: dataset train id of each unified class (-1 where the dataset lacks it)."""
@@ -294,6 +331,8 @@ def build_data_setup(cfg: Mapping[str, Any], meta: Mapping[str, Any] | None = No
         to_unified={n: np.asarray(space.dataset_to_unified[n], dtype=np.int64) for n in names},
         class_names={n: list(space.label_maps[n].class_names) for n in names},
         label_space=space,
+        label_budget=data_cfg.get("label_budget", "full"),
+        label_budget_seed=int(data_cfg.get("label_budget_seed", 0)),
     )
     if not meta:  # estimating offsets from data reads the train split with the run's own readers
         setup.ground_offsets, setup.ground_per_scan = _ground_offsets(data_cfg, setup)

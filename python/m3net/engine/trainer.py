@@ -107,7 +107,14 @@ class Trainer:
         self.val_set = self.setup.joint_dataset(cfg.data.val_split, train=False, max_scans=cfg.data.eval_max_scans)
 
         model = build_model(cfg.model, torch.from_numpy(self.setup.class_masks), cfg=cfg,
-                            dataset_names=self.setup.names, unified_names=self.setup.unified_names).to(self.device)
+                            dataset_names=self.setup.names, unified_names=self.setup.unified_names)
+        init_report = None
+        if cfg.model.get("init") and resume_state is None:  # transfer fine-tuning (a resumed run has its weights)
+            from .transfer import initialise_from
+
+            init_report = initialise_from(model, self.setup.names, self.setup.unified_names, cfg.model.init,
+                                          bn_init=str(cfg.transfer.bn_init), head_init=str(cfg.transfer.head_init))
+        model = model.to(self.device)
         self.model = model
         self.ddp_model: nn.Module = model
         if self.dist.world_size > 1:
@@ -163,6 +170,10 @@ class Trainer:
                 handle.writelines(self._pending_log)
             self._pending_log.clear()
             self.log(f"run folder {self.run_dir}", echo=True)
+            if init_report is not None:
+                self.log(init_report.summary(), echo=True)
+            for path in self.setup.write_budget_lists(self.run_dir):
+                self.log(f"label budget {self.setup.label_budget}: frame list {path}", echo=True)
 
         self.epoch = 0  # completed epochs
         self.iter_in_epoch = 0  # completed iterations of the current epoch

@@ -43,9 +43,14 @@ class SemanticPOSSDataset(_SequenceSplits):
 
 
 class SynLiDARDataset(_SequenceSplits):
-    # SynLiDAR has no official split; domain-adaptation work trains on all 13 sequences.
+    """SynLiDAR has no official split; domain-adaptation work trains on all 13 sequences (``all``).
+
+    Documented val split (m3net): sequence 12 is held out as ``val`` and ``train`` is 00-11, so a
+    fine-tuning run never validates on frames it trained on; ``all`` keeps the 13 sequences.
+    """
+
     name = "synlidar"
-    splits = {"train": [f"{i:02d}" for i in range(13)], "all": [f"{i:02d}" for i in range(13)]}
+    splits = {"train": [f"{i:02d}" for i in range(12)], "val": ["12"], "all": [f"{i:02d}" for i in range(13)]}
 
 
 class DAPS3DDataset(_SequenceSplits):
@@ -58,9 +63,20 @@ class DAPS3DDataset(_SequenceSplits):
         return self.root
 
     def split_sequences(self) -> list[str]:
-        if self.split not in ("train", "all"):
-            raise ValueError(f"{self.name}: no official {self.split!r} split; use 'all' (or 'train')")
-        return sorted(p.parent.name for p in self.root.glob(f"*/{self.layout.velodyne_dir}"))
+        """No official split. Documented m3net split: ``val`` = the last sequence directory in sorted
+        order, ``train`` = the others (with a single sequence: train = it, no val); ``all`` = every one."""
+        found = sorted(p.parent.name for p in self.root.glob(f"*/{self.layout.velodyne_dir}"))
+        key = {"valid": "val", "validation": "val"}.get(self.split, self.split)
+        if key == "all":
+            return found
+        if key == "train":
+            return found[:-1] if len(found) > 1 else found
+        if key == "val":
+            if len(found) < 2:
+                raise ValueError(f"{self.name}: {self.root} has {len(found)} sequence(s): the val split (the last "
+                                 f"sequence) needs at least 2")
+            return found[-1:]
+        raise ValueError(f"{self.name}: unknown split {self.split!r}; use train, val or all")
 
 
 class SemanticSTFDataset(_NoCameraMixin, SemanticKITTIDataset):

@@ -291,8 +291,8 @@ def test_clear_errors(tiny_overrides, tmp_path):
     cfg = load_config("quickstart", tiny_overrides + [f"data.roots.nuscenes={tmp_path / 'nowhere'}"])
     with pytest.raises(DatasetRootError, match="data.roots.nuscenes"):
         build_data_setup(cfg)
-    cfg = load_config("quickstart", tiny_overrides + ["data.datasets=[semanticposs]"])
-    with pytest.raises(DatasetRootError, match="semanticposs"):
+    cfg = load_config("quickstart", tiny_overrides + ["data.datasets=[daps3d]"])  # no synthetic DAPS-3D sensor
+    with pytest.raises(DatasetRootError, match="daps3d"):
         build_data_setup(cfg)
     with pytest.raises(ValueError, match="in_channels"):
         build_data_setup(load_config("quickstart", tiny_overrides + ["data.features=[x, y, z]"]))

@@ -36,6 +36,7 @@ def build_parser() -> argparse.ArgumentParser:
     robust.add_argument("--severities", default=None, metavar="1,2,3", help="severities (1-3 or light,moderate,heavy; default all)")
     robust.add_argument("--baseline", default=None, metavar="RUN", help="the CE baseline run, evaluated on the same corrupted data")
     robust.add_argument("--corruption-seed", type=int, default=0, help="seed of the corruptions (default 0)")
+    robust.add_argument("--datasets", default=None, metavar="A,B", help="only these of the run's datasets (default all)")
     return parser
 
 
@@ -52,7 +53,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             from m3net.engine.robustness import run_robustness
 
             out = run_robustness(args.run, args.corruptions, args.severities, args.baseline, overrides, args.device,
-                                 args.split, args.corruption_seed)
+                                 args.split, args.corruption_seed,
+                                 datasets=args.datasets.split(",") if args.datasets else None)
             print("\n\n".join(out["tables"].values()))
             print("wrote " + ", ".join(str(p) for p in out["files"]))
             if args.json:

@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
+import torch.utils.data
 
 from m3net.data.corruptions import CORRUPTIONS, SEVERITIES, CorruptionTransform, parse_corruptions
 from m3net.metrics.robustness import (ROBO3D_MINKUNET, Baseline, RobustnessReport, baseline_from_results,
@@ -78,6 +79,9 @@ def _is_synthetic(reader: Any) -> bool:
 def _corrupted_evaluator(run: Any, split: str, corruption: str | None, severity: str | None, seed: int,
                          synthetic: Mapping[str, bool]) -> Evaluator:
     dataset = run.setup.joint_dataset(split, train=False, max_scans=run.cfg.data.eval_max_scans)
+    for spec in dataset.domains:
+        if spec.name not in synthetic:  # not asked for: no scans (domain indices stay those of training)
+            spec.dataset = torch.utils.data.Subset(spec.dataset, [])
     if corruption is not None:
         for spec in dataset.domains:
             # First in the pipeline: the corruption works in the dataset's own sensor frame.
@@ -88,31 +92,37 @@ def _corrupted_evaluator(run: Any, split: str, corruption: str | None, severity:
 
 def corruption_results(run: Any, corruptions: Sequence[str] | str = "all", severities: Sequence[str] | None = None,
                        split: str | None = None, seed: int = 0, log: Callable[[str], None] = lambda m: None,
-                       done: Mapping[str, Any] | None = None) -> dict[str, dict[str, Any]]:
+                       done: Mapping[str, Any] | None = None, datasets: Sequence[str] | None = None) -> dict[str, dict[str, Any]]:
     """``{dataset: {"clean": mIoU, "corruptions": {corruption: {severity: mIoU}}, "synthetic": bool}}``
     (percentages) of a :class:`~m3net.engine.loaded_run.LoadedRun` on ``split`` (default data.val_split).
 
-    ``done`` (an earlier result of the same run, split and seed) is reused cell by cell.
+    ``datasets``: only these of the run's datasets (default all). ``done`` (an earlier result of
+    the same run, split and seed) is reused cell by cell.
     """
     corruptions = parse_corruptions(corruptions) if isinstance(corruptions, str) else list(corruptions)
     severities = list(severities or SEVERITIES)
     split = split or run.cfg.data.val_split
-    synthetic = {name: _is_synthetic(run.setup.reader(name, split)) for name in run.setup.names}
+    names = [n for n in run.setup.names if datasets is None or n in datasets]
+    unknown = sorted(set(datasets or ()) - set(run.setup.names))
+    if unknown or not names:
+        raise ValueError(f"datasets {unknown or list(datasets or ())} are not among the run's {run.setup.names}")
+    synthetic = {name: _is_synthetic(run.setup.reader(name, split)) for name in names}
     results: dict[str, dict[str, Any]] = {
-        name: {"clean": None, "corruptions": {}, "synthetic": synthetic[name]} for name in run.setup.names}
-    for name in run.setup.names:
+        name: {"clean": None, "corruptions": {}, "synthetic": synthetic[name]} for name in names}
+    for name in names:
         old = (done or {}).get(name) or {}
         results[name]["clean"] = old.get("clean")
         for k, by_sev in (old.get("corruptions") or {}).items():
             results[name]["corruptions"][k] = dict(by_sev)
 
     def score(corruption: str | None, severity: str | None) -> None:
-        missing = [n for n in run.setup.names if (results[n]["clean"] is None if corruption is None else
+        missing = [n for n in names if (results[n]["clean"] is None if corruption is None else
                                                   results[n]["corruptions"].get(corruption, {}).get(severity) is None)]
         if not missing:
             return
         evaluator = _corrupted_evaluator(run, split, corruption, severity, seed, synthetic)
         scores, seconds = evaluator.evaluate()
+        scores = {n: s for n, s in scores.items() if n in results}
         for name, s in scores.items():
             miou = 100.0 * float(s.miou) if not math.isnan(s.miou) else float("nan")
             if corruption is None:
@@ -206,7 +216,8 @@ def _store_results(folder: Path, checkpoint: Path, split: str, seed: int, result
 
 def evaluate_run_corruptions(run_or_ckpt: str | Path, corruptions: Sequence[str], severities: Sequence[str],
                              overrides: Sequence[str] = (), device: str | None = None, split: str | None = None,
-                             seed: int = 0, log: Callable[[str], None] = print, reuse: bool = True) -> tuple[Any, dict]:
+                             seed: int = 0, log: Callable[[str], None] = print, reuse: bool = True,
+                             datasets: Sequence[str] | None = None, strict: bool = True) -> tuple[Any, dict]:
     """Load a run, evaluate (or reuse from ``<run>/robustness/corruptions.json``) its corruption
     results; returns ``(LoadedRun, results)`` and stores the results in the run folder."""
     from .loaded_run import load_run
@@ -215,28 +226,33 @@ def evaluate_run_corruptions(run_or_ckpt: str | Path, corruptions: Sequence[str]
     folder = run_folder_of(run.checkpoint_path)
     split = split or run.cfg.data.val_split
     done = _stored_results(folder, split, seed) if reuse else None
-    results = corruption_results(run, corruptions, severities, split=split, seed=seed, log=log, done=done)
-    _store_results(folder, run.checkpoint_path, split, seed, results)
+    if datasets is not None and not strict:  # only those of the run's datasets that are asked for
+        asked, datasets = list(datasets), [n for n in run.setup.names if n in datasets]
+        if not datasets:
+            raise ValueError(f"{run_or_ckpt}: trained on {run.setup.names}, none of {asked}")
+    results = corruption_results(run, corruptions, severities, split=split, seed=seed, log=log, done=done, datasets=datasets)
+    _store_results(folder, run.checkpoint_path, split, seed, {**(done or {}), **results})
     return run, results
 
 
 def run_robustness(run_or_ckpt: str | Path, corruptions: str | Sequence[str] = "all", severities: str | Sequence[str] | None = None,
                    baseline: str | Path | None = None, overrides: Sequence[str] = (), device: str | None = None,
                    split: str | None = None, seed: int = 0, out_dir: str | Path | None = None,
-                   log: Callable[[str], None] = print) -> dict[str, Any]:
+                   log: Callable[[str], None] = print, datasets: Sequence[str] | None = None) -> dict[str, Any]:
     """The whole ``m3net-eval RUN --corruptions ...``: evaluate the run (and the baseline run, if
     named and not already evaluated), build the reports, write ``report.json`` and one radar PNG per
     dataset into ``<run>/robustness/`` (or ``out_dir``). Returns ``{"reports", "tables", "files"}``."""
     names = parse_corruptions(corruptions) if isinstance(corruptions, str) else list(corruptions)
     sev = parse_severities(severities)
-    run, results = evaluate_run_corruptions(run_or_ckpt, names, sev, overrides, device, split, seed, log)
+    run, results = evaluate_run_corruptions(run_or_ckpt, names, sev, overrides, device, split, seed, log, datasets=datasets)
     folder = run_folder_of(run.checkpoint_path)
     model_name = str(run.cfg.experiment.get("name") or folder.name)
     base_results, base_name = None, None
     if baseline is not None:
         data_overrides = [o for o in overrides if o.startswith("data.roots.") or o.startswith("data.synthetic.")]
         brun, base_results = evaluate_run_corruptions(baseline, names, sev, data_overrides, device, split, seed,
-                                                      log=lambda m: log(f"baseline {m}"))
+                                                      log=lambda m: log(f"baseline {m}"), datasets=list(results),
+                                                      strict=False)
         base_name = str(brun.cfg.experiment.get("name") or run_folder_of(brun.checkpoint_path).name)
     reports = robustness_reports(results, base_results, model=model_name, baseline_name=base_name or "baseline")
     out = Path(out_dir) if out_dir is not None else folder / "robustness"

@@ -240,7 +240,8 @@ def main(argv=None) -> int:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--jobs", type=int, default=1, help="trainings / evaluations run at the same time")
     parser.add_argument("--workdir", default=None, help="run folders and the synthetic data (default runs/transfer_tables_<scale>)")
-    parser.add_argument("--json", default=None, help="finished cells (default benchmarks/transfer_tables_<scale>.json)")
+    parser.add_argument("--json", "--out", dest="json", default=None,
+                        help="finished cells (default benchmarks/transfer_tables_<scale>.json)")
     parser.add_argument("--time-limit", type=float, default=None, help="start no new job after this many seconds")
     parser.add_argument("--tables-only", action="store_true", help="print the tables from the JSON and exit")
     parser.add_argument("--python", default=None, help="interpreter for the jobs (default: this one)")

@@ -44,15 +44,19 @@ def test_run_robustness_tables_baseline_and_radar(tiny_run, tmp_path, monkeypatc
     base = tmp_path / "base"
     shutil.copytree(tiny_run, base)
     out = robustness.run_robustness(run, "beam_missing,motion_blur,cross_sensor", None, baseline=base, device="cpu",
-                                    log=lambda m: None)
+                                    log=lambda m: None, datasets=["semantickitti"])
     stored = json.loads((run / "robustness" / "corruptions.json").read_text())["datasets"]
+    assert list(stored) == list(out["reports"]) == ["semantickitti"]
     for name, report in out["reports"].items():
         res = stored[name]
         assert res["synthetic"] is True
         clean = res["clean"]
         for k, by_sev in res["corruptions"].items():
             values = [by_sev[s] for s in ("light", "moderate", "heavy")]
-            assert report.rr[k] == pytest.approx(100 * sum(values) / (3 * clean))
+            if clean > 0:
+                assert report.rr[k] == pytest.approx(100 * sum(values) / (3 * clean))
+            else:  # a 2-iteration model may score 0: RR undefined
+                assert np.isnan(report.rr[k]) and any("no RR" in n for n in report.notes)
             # The baseline is evaluated on the same corrupted data: its copy of this model scores the same.
             assert report.ce[k] == pytest.approx(100.0)
         assert report.mce == pytest.approx(100.0)
@@ -61,16 +65,16 @@ def test_run_robustness_tables_baseline_and_radar(tiny_run, tmp_path, monkeypatc
     from m3net.engine.loaded_run import load_run
 
     scores, _ = load_run(run, device="cpu").evaluator().evaluate()
-    for name, s in scores.items():
-        assert stored[name]["clean"] == pytest.approx(100 * s.miou)
+    assert stored["semantickitti"]["clean"] == pytest.approx(100 * scores["semantickitti"].miou)
 
     # A second call reuses the stored cells (no evaluation at all), and the CLI prints the table.
     calls = []
     real = robustness._corrupted_evaluator
     monkeypatch.setattr(robustness, "_corrupted_evaluator", lambda *a, **k: calls.append(a[2:4]) or real(*a, **k))
-    assert eval_main([str(run), "--corruptions", "beam_missing,motion_blur,cross_sensor", "--device", "cpu"]) == 0
+    assert eval_main([str(run), "--corruptions", "beam_missing,motion_blur,cross_sensor", "--device", "cpu",
+                      "--datasets", "semantickitti"]) == 0
     printed = capsys.readouterr().out
     assert calls == [] and "mCE" in printed and "beam_missing" in printed and "SYNTHETIC" in printed
     assert "no CE baseline for the SYNTHETIC benchmark" in printed  # no --baseline: no CE
-    assert eval_main([str(run), "--corruptions", "fog", "--severities", "1", "--device", "cpu"]) == 0
+    assert eval_main([str(run), "--corruptions", "fog", "--severities", "1", "--device", "cpu", "--datasets", "semantickitti"]) == 0
     assert calls == [("fog", "light")] and "CE / RR need all three" in capsys.readouterr().out

@@ -156,7 +156,7 @@ def test_init_clear_errors(tmp_path):
     _, new_space, model = _model_and_setup(["semanticposs"])
     with pytest.raises(InitError, match="bn_init='waymo'"):
         initialise_from(model, ["semanticposs"], new_space.names, ckpt, bn_init="waymo")
-    with pytest.raises(FileNotFoundError):
+    with pytest.raises(InitError, match="model.init=.*nope.pt: no checkpoint"):
         initialise_from(model, ["semanticposs"], new_space.names, tmp_path / "nope.pt")
     garbage = tmp_path / "garbage.pt"
     garbage.write_bytes(b"not a checkpoint")

@@ -83,7 +83,7 @@ def _corrupted_evaluator(run: Any, split: str, corruption: str | None, severity:
         if spec.name not in synthetic:  # not asked for: no scans (domain indices stay those of training)
             spec.dataset = torch.utils.data.Subset(spec.dataset, [])
     if corruption is not None:
-        for spec in dataset.domains:
+        for spec in (d for d in dataset.domains if d.name in synthetic):
             # First in the pipeline: the corruption works in the dataset's own sensor frame.
             spec.transform.transforms.insert(0, CorruptionTransform(corruption, severity, spec.name, seed=seed,
                                                                     synthetic=synthetic[spec.name]))
@@ -174,14 +174,19 @@ def robustness_reports(results: Mapping[str, Mapping[str, Any]], baseline: Mappi
         else:
             note = ("no CE baseline for the SYNTHETIC benchmark: name one with --baseline RUN" if synthetic
                     else f"no published CE baseline for {name}: name one with --baseline RUN")
-        clean = float(res["clean"])
+        clean = float(res["clean"]) if res.get("clean") is not None else float("nan")
+        usable_clean = clean if clean > 0 else 1.0  # RR is undefined for a clean mIoU of 0 (set to NaN below)
         if base is not None:
-            report = robustness_report(per, clean, base, model=f"{model} [{name}]", synthetic=synthetic)
+            report = robustness_report(per, usable_clean, base, model=f"{model} [{name}]", synthetic=synthetic)
         else:
-            report = robustness_report(per, clean, Baseline("none", {k: 0.0 for k in per}), model=f"{model} [{name}]",
-                                       synthetic=synthetic)
+            report = robustness_report(per, usable_clean, Baseline("none", {k: 0.0 for k in per}),
+                                       model=f"{model} [{name}]", synthetic=synthetic)
             report.baseline = "none"
             report.ce = {k: float("nan") for k in report.ce}
+        report.clean_miou = clean
+        if not clean > 0:
+            report.rr = {k: float("nan") for k in report.rr}
+            report.notes.append(f"clean mIoU is {clean}: no RR")
         if note:
             report.notes.append(note)
         reports[name] = report

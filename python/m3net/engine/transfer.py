@@ -25,6 +25,7 @@ from typing import Any, Mapping, Sequence
 import torch
 from torch import nn
 
+from m3net.config import ConfigError
 from m3net.models.decoupled_norm import DecoupledBatchNorm
 
 from .checkpoint import CheckpointError, open_checkpoint
@@ -34,8 +35,9 @@ __all__ = ["InitError", "InitReport", "initialise_from"]
 _BN_TENSORS = ("weight", "bias", "running_mean", "running_var", "num_batches_tracked")
 
 
-class InitError(ValueError):
-    """A checkpoint that cannot initialise this model (names the checkpoint and the problem)."""
+class InitError(ConfigError):
+    """A ``model.init`` that cannot initialise this model (names the checkpoint and the problem);
+    a ConfigError, so the commands report it as one line."""
 
 
 @dataclass

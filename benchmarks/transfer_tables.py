@@ -42,7 +42,7 @@ SCALES = {
     "tiny": {
         "num_train": 20, "num_val": 2, "extent": 20.0, "voxel": 0.5, "max_points": 6000,
         "backbone": ["model.backbone.name=point_mlp", "model.backbone.channels=[16, 32]"],
-        "source": {"epochs": 1, "iters": 40, "batch": 2}, "finetune": {"epochs": 1, "iters": 15, "batch": 2},
+        "source": {"epochs": 1, "iters": 120, "batch": 2}, "finetune": {"epochs": 1, "iters": 40, "batch": 2},
         "eval_max_scans": 1, "num_workers": 0, "threads": 1, "with_images": True,
     },
     "gpu": {

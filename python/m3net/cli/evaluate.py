@@ -52,9 +52,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.corruptions:
             from m3net.engine.robustness import run_robustness
 
-            out = run_robustness(args.run, args.corruptions, args.severities, args.baseline, overrides, args.device,
-                                 args.split, args.corruption_seed,
-                                 datasets=args.datasets.split(",") if args.datasets else None)
+            try:
+                out = run_robustness(args.run, args.corruptions, args.severities, args.baseline, overrides, args.device,
+                                     args.split, args.corruption_seed,
+                                     datasets=args.datasets.split(",") if args.datasets else None)
+            except ValueError as exc:  # unknown corruption / severity / dataset, incomplete baseline
+                print(f"m3net-eval: error: {exc}", file=sys.stderr)
+                return 2
             print("\n\n".join(out["tables"].values()))
             print("wrote " + ", ".join(str(p) for p in out["files"]))
             if args.json:

@@ -103,9 +103,8 @@ def corruption_results(run: Any, corruptions: Sequence[str] | str = "all", sever
     severities = list(severities or SEVERITIES)
     split = split or run.cfg.data.val_split
     names = [n for n in run.setup.names if datasets is None or n in datasets]
-    unknown = sorted(set(datasets or ()) - set(run.setup.names))
-    if unknown or not names:
-        raise ValueError(f"datasets {unknown or list(datasets or ())} are not among the run's {run.setup.names}")
+    if not names:  # asked-for datasets the run was not trained on are left out; none at all is an error
+        raise ValueError(f"none of the datasets {list(datasets or ())} is among the run's {run.setup.names}")
     synthetic = {name: _is_synthetic(run.setup.reader(name, split)) for name in names}
     results: dict[str, dict[str, Any]] = {
         name: {"clean": None, "corruptions": {}, "synthetic": synthetic[name]} for name in names}
@@ -222,7 +221,7 @@ def _store_results(folder: Path, checkpoint: Path, split: str, seed: int, result
 def evaluate_run_corruptions(run_or_ckpt: str | Path, corruptions: Sequence[str], severities: Sequence[str],
                              overrides: Sequence[str] = (), device: str | None = None, split: str | None = None,
                              seed: int = 0, log: Callable[[str], None] = print, reuse: bool = True,
-                             datasets: Sequence[str] | None = None, strict: bool = True) -> tuple[Any, dict]:
+                             datasets: Sequence[str] | None = None) -> tuple[Any, dict]:
     """Load a run, evaluate (or reuse from ``<run>/robustness/corruptions.json``) its corruption
     results; returns ``(LoadedRun, results)`` and stores the results in the run folder."""
     from .loaded_run import load_run
@@ -231,10 +230,6 @@ def evaluate_run_corruptions(run_or_ckpt: str | Path, corruptions: Sequence[str]
     folder = run_folder_of(run.checkpoint_path)
     split = split or run.cfg.data.val_split
     done = _stored_results(folder, split, seed) if reuse else None
-    if datasets is not None and not strict:  # only those of the run's datasets that are asked for
-        asked, datasets = list(datasets), [n for n in run.setup.names if n in datasets]
-        if not datasets:
-            raise ValueError(f"{run_or_ckpt}: trained on {run.setup.names}, none of {asked}")
     results = corruption_results(run, corruptions, severities, split=split, seed=seed, log=log, done=done, datasets=datasets)
     _store_results(folder, run.checkpoint_path, split, seed, {**(done or {}), **results})
     return run, results
@@ -256,8 +251,7 @@ def run_robustness(run_or_ckpt: str | Path, corruptions: str | Sequence[str] = "
     if baseline is not None:
         data_overrides = [o for o in overrides if o.startswith("data.roots.") or o.startswith("data.synthetic.")]
         brun, base_results = evaluate_run_corruptions(baseline, names, sev, data_overrides, device, split, seed,
-                                                      log=lambda m: log(f"baseline {m}"), datasets=list(results),
-                                                      strict=False)
+                                                      log=lambda m: log(f"baseline {m}"), datasets=list(results))
         base_name = str(brun.cfg.experiment.get("name") or run_folder_of(brun.checkpoint_path).name)
     reports = robustness_reports(results, base_results, model=model_name, baseline_name=base_name or "baseline")
     out = Path(out_dir) if out_dir is not None else folder / "robustness"

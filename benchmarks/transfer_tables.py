@@ -46,11 +46,11 @@ SCALES = {
         "eval_max_scans": 1, "num_workers": 0, "threads": 1, "with_images": True,
     },
     "gpu": {
-        "num_train": 40, "num_val": 8, "extent": 30.0, "voxel": 0.2, "max_points": 60000,
+        "num_train": 32, "num_val": 6, "extent": 30.0, "voxel": 0.2, "max_points": 60000,
         "backbone": ["model.backbone.channels=[32, 32, 64, 128, 128, 64, 48, 48]",
                      "model.backbone.layers=[1, 1, 1, 1, 1, 1, 1, 1]"],
-        "source": {"epochs": 6, "iters": 100, "batch": 4}, "finetune": {"epochs": 3, "iters": 50, "batch": 4},
-        "eval_max_scans": 4, "num_workers": 2, "threads": 2, "with_images": True,
+        "source": {"epochs": 4, "iters": 100, "batch": 4}, "finetune": {"epochs": 3, "iters": 40, "batch": 4},
+        "eval_max_scans": 3, "num_workers": 2, "threads": 2, "with_images": True,
     },
 }
 
@@ -163,11 +163,12 @@ class Driver:
             self.save()
 
     def generate_data(self) -> None:
-        """Generate both synthetic folders once, before concurrent jobs start."""
+        """Generate both synthetic folders (three sensors; transfer sensors) at once, before the jobs start."""
         code = ("import sys; from m3net.config import load_config; from m3net.engine.data_setup import ensure_synthetic_data; "
-                "cfg = load_config('m3net-data', sys.argv[1:]); "
-                "ensure_synthetic_data(cfg.data, ['semantickitti', 'nuscenes', 'waymo', 'semanticposs', 'synlidar'])")
-        self._subprocess("generate", [self.python, "-c", code, *self.common()])
+                "cfg = load_config('m3net-data', sys.argv[2:]); ensure_synthetic_data(cfg.data, sys.argv[1].split(','))")
+        groups = {"generate": "semantickitti,nuscenes,waymo", "generate-transfer": ",".join(TARGETS)}
+        with ThreadPoolExecutor(2) as pool:
+            list(pool.map(lambda kv: self._subprocess(kv[0], [self.python, "-c", code, kv[1], *self.common()]), groups.items()))
 
     def run(self) -> None:
         jobs = max(1, int(self.args.jobs))

@@ -198,6 +198,14 @@ class Driver:
         self.state["device"] = self.args.device
         self.save()
 
+    def check(self) -> None:
+        """Resolve every training config (schema-checked) and print the commands; trains nothing."""
+        from m3net.config import load_config
+
+        for name, argv in {**self.source_runs(), **self.finetune_runs()}.items():
+            load_config(argv[1], argv[2:])
+            print(f"{name}: m3net-train {' '.join(argv)} --run-dir {self.workdir / name}")
+
     # ------------------------------------------------------------------------------- tables
     def tables(self) -> str:
         from m3net.engine.robustness import robustness_reports
@@ -246,8 +254,12 @@ def main(argv=None) -> int:
     parser.add_argument("--time-limit", type=float, default=None, help="start no new job after this many seconds")
     parser.add_argument("--tables-only", action="store_true", help="print the tables from the JSON and exit")
     parser.add_argument("--python", default=None, help="interpreter for the jobs (default: this one)")
+    parser.add_argument("--dry-run", action="store_true", help="check every config and print the commands; train nothing")
     args = parser.parse_args(argv)
     driver = Driver(args)
+    if args.dry_run:
+        driver.check()
+        return 0
     if not args.tables_only:
         driver.run()
     print(driver.tables())

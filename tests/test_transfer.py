@@ -154,6 +154,14 @@ def test_init_clear_errors(tmp_path):
     with pytest.raises(InitError, match=r"has shape .* in the checkpoint .*channels=\[8, 8"):
         initialise_from(wide, ["semanticposs"], new_space.names, ckpt)
     _, new_space, model = _model_and_setup(["semanticposs"])
+    from m3net.config import load_config
+    from m3net.models import build_model
+
+    mlp_cfg = load_config("m3net-data", ["data.datasets=[semanticposs]", "model.backbone.name=point_mlp",
+                                         "model.backbone.channels=[8, 8]"])
+    mlp = build_model(mlp_cfg.model, torch.ones(1, len(new_space.names), dtype=torch.bool), cfg=mlp_cfg)
+    with pytest.raises(InitError, match=r"lacks \d+ backbone tensor.*name=minkunet"):
+        initialise_from(mlp, ["semanticposs"], new_space.names, ckpt)
     with pytest.raises(InitError, match="bn_init='waymo'"):
         initialise_from(model, ["semanticposs"], new_space.names, ckpt, bn_init="waymo")
     with pytest.raises(InitError, match="model.init=.*nope.pt: no checkpoint"):

@@ -121,6 +121,11 @@ def initialise_from(model: nn.Module, dataset_names: Sequence[str], unified_name
             domain_rows[d] = src_names.index(bn_init)
             report.bn_domains[name] = f"{bn_init} (transfer.bn_init)"
 
+    missing_core = [k for k in new_state if k not in src_model and not k.startswith(("head.", "aux_heads."))]
+    if missing_core:
+        raise InitError(f"model.init={path}: the checkpoint lacks {len(missing_core)} backbone tensor(s) of this "
+                        f"model, e.g. {missing_core[:3]} (checkpoint model.backbone: name={backbone_cfg.get('name')}, "
+                        f"channels={backbone_cfg.get('channels')}); build this run with the same model.backbone settings")
     out: dict[str, torch.Tensor] = {}
     for key, target in new_state.items():
         if key not in src_model:
@@ -170,9 +175,5 @@ def initialise_from(model: nn.Module, dataset_names: Sequence[str], unified_name
         report.classes_new = list(unified_names)
     if shared_source:
         report.bn_domains = {k: "the checkpoint's shared BatchNorm" for k in report.bn_domains}
-    missing_core = [k for k in report.fresh if not (k.startswith("head.") or k.startswith("aux_heads."))]
-    if missing_core:
-        raise InitError(f"model.init={path}: the checkpoint lacks {len(missing_core)} backbone tensor(s) of this "
-                        f"model, e.g. {missing_core[:3]} (checkpoint model.backbone.name={backbone_cfg.get('name')})")
     model.load_state_dict({**new_state, **out})
     return report

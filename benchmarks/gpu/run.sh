@@ -2,7 +2,8 @@
 # One GPU-machine session: build m3net with CUDA, run the CUDA tests, run the benchmarks, and leave
 # logs + JSON under $OUT. Used through the device tool; prints a short summary last.
 #   TESTS   test folder or files (default: tests)  PYTEST_ARGS  e.g. "-k cuda"  TEST_TIMEOUT  s per file
-#   BENCHES benchmark scripts to run (space separated)
+#   BENCHES benchmark scripts to run (space separated)  BENCH_TIMEOUT  s per benchmark (300)
+#   DEADLINE  s after the start when no new test file or benchmark starts (unset: none)
 #   BENCHES=issue17   every row of issue 17's goal table in one call: MinkUNet vs spconv (b1/b4,
 #                     AMP/fp32, inference/train, kernel-map breakdown), the trainer step vs the bare
 #                     backbone step and training throughput, CUDA voxelize vs torch.unique (spconv
@@ -19,6 +20,11 @@ mkdir -p "$OUT" "$LOGS"
 log() { echo "[gpu] $*" | tee -a "$LOGS/summary.txt"; }
 pack() { cp "$LOGS/summary.txt" "$OUT/summary.txt" 2>/dev/null; tar czf "$OUT/logs.tgz" -C /tmp m3net-logs; }
 trap pack EXIT
+# A TERM (the device tool's limit, or `timeout`) still packs the logs gathered so far.
+trap 'log "terminated"; exit 143' TERM INT
+START=$(date +%s)
+# DEADLINE: seconds after which no new test file or benchmark is started (default: no limit).
+late() { [ -n "${DEADLINE:-}" ] && [ $(( $(date +%s) - START )) -ge "$DEADLINE" ]; }
 log "$(date -u +%F' '%T) $(nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader)"
 log "python $(python3 --version 2>&1 | cut -d' ' -f2), torch $(python3 -c 'import torch; print(torch.__version__)')"
 log "packages: $(python3 - <<'PY'
@@ -59,6 +65,7 @@ python3 -c "import m3net; print('[gpu] m3net CUDA kernels:', m3net.WITH_CUDA)" |
 if [ "${TESTS:-tests}" != "none" ]; then
   for f in $(ls ${TESTS:-tests}/test_*.py 2>/dev/null || echo ${TESTS}); do
     name=$(basename "$f" .py)
+    if late; then log "deadline: $name not run"; continue; fi
     timeout "${TEST_TIMEOUT:-240}" python3 -m pytest -q -rs -p no:cacheprovider ${PYTEST_ARGS:-} "$f" >"$LOGS/pytest_$name.log" 2>&1
     rc=$?
     [ $rc -eq 5 ] && continue  # no test selected in this file
@@ -75,7 +82,8 @@ for entry in ${BENCHES:-}; do
   IFS=@ read -r -a parts <<<"$entry"
   bench=${parts[0]}
   name=$(basename "$bench" .py)
-  python3 "$bench" "${parts[@]:1}" --out "$LOGS/$name.json" >"$LOGS/$name.log" 2>&1
+  if late; then log "deadline: $name not run"; continue; fi
+  timeout "${BENCH_TIMEOUT:-300}" python3 "$bench" "${parts[@]:1}" --out "$LOGS/$name.json" >"$LOGS/$name.log" 2>&1
   log "$name rc=$?"
   tail -n 12 "$LOGS/$name.log"
 done

@@ -137,21 +137,24 @@ loss:
   lovasz: 1.0
   label_smoothing: 0.0
 
-# -- cameras branch: cameras in the data path and feature-space alignment (issue 10) --------------
-# m3net.data.cameras, m3net.models.domain_aware, m3net.losses.feature_alignment. Inert until the
-# trainer wires them in (presets m3net-df / quickstart-df); the image encoder itself is `encoders`'.
+# Cameras in the data path and feature-space alignment (paper sec. 3.2). With cameras.enabled
+# every training sample carries its camera images (decoded once, resized to the image encoder's
+# input) or their cached features, and the model gets the `pixels` head (image features at the
+# point-pixel pairs, m3net.models.pixel_features); feature_alignment.enabled adds the projection
+# head + domain-aware module and the L_cma / L_v2p loss terms (presets m3net-df, quickstart-df).
 cameras:
-  enabled: false           # carry each sample's camera images (or cached features) to the batch
-  input_hw: null           # [H, W] images are resized to (null = the image encoder's input_hw)
-  resize: stretch          # stretch (each axis to input_hw) | letterbox (keep aspect, pad bottom/right, as SAM)
+  enabled: false           # carry each training sample's cameras to the batch and build the `pixels` head
+  input_hw: null           # [H, W] images are resized to; null = model.image_encoder.input_hw (the only other allowed value)
+  resize: stretch          # stretch (each axis to input_hw) | letterbox (keep aspect, pad bottom/right, as SAM; not with a feature cache)
   datasets: null           # datasets whose cameras are used; null = every one that has cameras
   missing_images: error    # error (name the absent image file) | skip (drop that camera)
   min_depth: 1.0           # metres in front of the camera a point must be to pair (nuScenes devkit: 1 m)
 feature_alignment:
-  weights: {cma: 1.0, v2p: 1.0}   # L_cma (eq. cos-loss1) and L_v2p (eq. cos-loss2); 0 disables a term
-  level: voxel             # voxel: a voxel's paired pixel features are averaged (one term per voxel) | pair
+  enabled: false           # projection head + domain-aware module + L_cma / L_v2p (needs cameras.enabled)
+  weights: {cma: 1.0, v2p: 1.0}   # L_cma (eq. cos-loss1) and L_v2p (eq. cos-loss2); 0 disables a term (v2p 0: no domain-aware module)
+  level: voxel             # voxel: a voxel's paired pixel features are averaged (one term per voxel) | pair: one term per pair
   projection:
-    channels: null         # c of the projected point features; null = the image encoder's out_channels
+    channels: null         # c of the projected point features; must be null (= the image features' channels)
     hidden: null           # null: one Linear (M3Net release); an int: Linear-ReLU-Linear
   domain_aware:            # eqs. fea-forward1/2; see the design note in m3net/models/domain_aware.py
     other_datasets: mean   # F~_v slots of the other datasets: mean (batch mean of their cameras) | zeros

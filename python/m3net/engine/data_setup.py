@@ -25,6 +25,7 @@ from m3net.data.ground import GROUND_MODES, PERCENTILE_REFUSED, estimate_dataset
 __all__ = [
     "DataSetup",
     "DatasetRootError",
+    "build_camera_loader",
     "build_data_setup",
     "ensure_synthetic_data",
     "resolve_point_range",
@@ -165,7 +166,20 @@ class DataSetup:
     to_unified: dict[str, np.ndarray]
     class_names: dict[str, list[str]]
     label_space: Any = field(default=None, repr=False)
+    # The resolved config, when cameras.enabled: training samples then carry their cameras
+    # (:meth:`camera_loader`, built on first use so evaluation never opens images or caches).
+    camera_cfg: Mapping[str, Any] | None = field(default=None, repr=False)
+    log: Any = field(default=None, repr=False)
     _readers: dict[tuple[str, str], Any] = field(default_factory=dict, repr=False)
+    _cameras: Any = field(default=None, repr=False)
+
+    def camera_loader(self) -> Any:
+        """The training :class:`~m3net.data.cameras.CameraLoader` (None unless ``cameras.enabled``)."""
+        if self.camera_cfg is None:
+            return None
+        if self._cameras is None:
+            self._cameras = build_camera_loader(self.camera_cfg, log=self.log or (lambda message: None))
+        return self._cameras
 
     def reader(self, name: str, split: str) -> Any:
         """The ``split`` reader of dataset ``name`` (a ``Dataset[Scan]``), built once per run."""
@@ -175,11 +189,15 @@ class DataSetup:
         return self._readers[key]
 
     def joint_dataset(self, split: str | None, train: bool, aug_cfg: Mapping | None = None, max_points: int | None = None,
-                      mix3d_p: float = 0.0, max_scans: int | None = None) -> JointDataset:
+                      mix3d_p: float = 0.0, max_scans: int | None = None, cameras: Any = "auto") -> JointDataset:
         """A :class:`JointDataset` over ``split`` of every dataset, with train or eval transforms.
 
         ``split=None``: no readers, only the per-dataset pipelines (turning given scans into samples).
+        ``cameras``: a CameraLoader, None (points only) or ``auto`` (training sets get
+        :meth:`camera_loader` when ``cameras.enabled``; evaluation sets none).
         """
+        if isinstance(cameras, str) and cameras == "auto":
+            cameras = self.camera_loader() if train else None
         domains = []
         for name in self.names:
             reader = None if split is None else self.reader(name, split)
@@ -197,7 +215,7 @@ class DataSetup:
                 train=train,
             )
             domains.append(DomainSpec(name, reader, transform, self.voxel_sizes[name], self.to_unified[name]))
-        return JointDataset(domains, self.feature_keys, mix3d_p=mix3d_p if train else 0.0)
+        return JointDataset(domains, self.feature_keys, mix3d_p=mix3d_p if train else 0.0, cameras=cameras)
 
     def unified_to_local(self) -> torch.Tensor:
         """``[D, K]`` int64: dataset train id of each unified class (-1 where the dataset lacks it)."""
@@ -297,7 +315,44 @@ def build_data_setup(cfg: Mapping[str, Any], meta: Mapping[str, Any] | None = No
     )
     if not meta:  # estimating offsets from data reads the train split with the run's own readers
         setup.ground_offsets, setup.ground_per_scan = _ground_offsets(data_cfg, setup)
+    if (cfg.get("cameras") or {}).get("enabled", False):
+        setup.camera_cfg, setup.log = cfg, log
     return setup
+
+
+def build_camera_loader(cfg: Mapping[str, Any], log=print) -> Any:
+    """The :class:`~m3net.data.cameras.CameraLoader` of ``cfg`` (``cameras`` + ``model.image_encoder``).
+
+    Images are resized to the image encoder's ``input_hw``. With ``model.image_encoder.feature_cache``
+    the samples carry the cached maps instead of images; the cache is opened with the configured
+    encoder's fingerprint and refused (``FeatureCacheMismatch``) when another encoder wrote it.
+    """
+    from m3net.data.cameras import CameraLoader, CameraOptions
+
+    cam_cfg = cfg["cameras"]
+    enc_cfg = cfg["model"]["image_encoder"]
+    encoder_hw = [int(v) for v in enc_cfg["input_hw"]]
+    if cam_cfg.get("input_hw") is not None and [int(v) for v in cam_cfg["input_hw"]] != encoder_hw:
+        raise ValueError(f"cameras.input_hw={list(cam_cfg['input_hw'])} differs from model.image_encoder.input_hw="
+                         f"{encoder_hw}: the encoder takes images of its own input size; set cameras.input_hw=null")
+    features = None
+    if enc_cfg.get("feature_cache"):
+        if str(cam_cfg.get("resize", "stretch")) != "stretch":
+            raise ValueError("model.image_encoder.feature_cache holds features of whole images stretched to input_hw "
+                             f"(m3net-cache-features); cameras.resize={cam_cfg.get('resize')!r} needs online encoding "
+                             "(feature_cache=null) or cameras.resize=stretch")
+        from m3net.data.feature_cache import FeatureCache
+        from m3net.models.encoders import image_encoder_fingerprint
+
+        features = FeatureCache(str(enc_cfg["feature_cache"]), image_encoder_fingerprint(enc_cfg))
+    options = CameraOptions.from_config(cam_cfg, input_hw=encoder_hw)
+    from m3net.models.pixel_features import image_feature_source
+
+    source = image_feature_source(enc_cfg)
+    which = "every dataset with cameras" if options.datasets is None else ", ".join(options.datasets)
+    log(f"cameras: {which}, images resized to {options.input_hw[0]}x{options.input_hw[1]} ({options.resize}); "
+        f"image features: {source.description}")
+    return CameraLoader(options, features)
 
 
 def _reader(name: str, root: str, split: str) -> Any:

@@ -7,6 +7,9 @@ from .build import BACKBONES, build_backbone, build_model, build_norm_layer
 from .decoupled_norm import DecoupledBatchNorm, decoupled_norm_layer
 from .point_mlp import PointMLP
 from .segmentor import SegmentationOutput, Segmentor, mask_logits, voxel_majority_labels
+# Auxiliary heads register themselves in m3net.models.heads.AUX_HEADS on import (`pixels` first).
+from . import pixel_features as _pixel_features  # noqa: F401,E402
+from . import feature_alignment_head as _feature_alignment_head  # noqa: F401,E402
 
 __all__ = [
     "BACKBONES",

@@ -1,14 +1,18 @@
 """Feature embeddings coloured by dataset (the paper's Fig. 4): image features at point-pixel pairs
-and point features of the paired voxels, projected to 2-D by PCA or t-SNE and drawn side by side.
+and point features of the paired voxels, before and after feature-space alignment, projected to
+2-D by PCA or t-SNE and drawn side by side.
 
-Command (writes one PNG; ``--config`` shows an untrained model, a run folder a trained one)::
+Command (writes one PNG)::
 
-    .venv/bin/python -m m3net.viz.embedding runs/<run> --out features.png --method tsne
-    .venv/bin/python -m m3net.viz.embedding --config quickstart --out features.png
+    .venv/bin/m3net-viz tsne runs/<run>                 # -> runs/<run>/features_tsne.png
+    .venv/bin/m3net-viz pca runs/<run> --out f.png
+    .venv/bin/python -m m3net.viz.embedding --config quickstart --out features.png   # untrained model
 
-Without an image encoder (``--image-features rgb``), the image panel shows 8x8-averaged RGB patches
-("RGB patches", a pixel-statistics baseline, not an encoder); the integration round adds the real
-encoders of ``m3net.models.encoders``.
+Panels for a run: the image features F_v at the pairs (the run's frozen encoder or feature cache;
+``--image-features rgb``: 8x8-averaged RGB patches, a pixel-statistics baseline, not an encoder),
+F_vf of the domain-aware module when the run has one, and the point features of the paired voxels
+(F̂_p, through the run's projection head when it has one, else the backbone's) of a freshly
+initialised model of the same config ("before") and of the trained checkpoint ("after").
 """
 from __future__ import annotations
 
@@ -22,8 +26,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["DATASET_COLORS", "FeaturePanel", "collect_alignment_features", "embed_2d", "plot_feature_embeddings",
-           "rgb_patch_features"]
+__all__ = ["DATASET_COLORS", "FeaturePanel", "alignment_panels", "collect_alignment_features", "embed_2d",
+           "plot_feature_embeddings", "rgb_patch_features"]
 
 # The paper's Fig. 4 colours: nuScenes blue, SemanticKITTI red, Waymo green.
 DATASET_COLORS = {"nuscenes": "#3b6fd4", "semantickitti": "#d43b3b", "waymo": "#2e9e4a"}
@@ -166,27 +170,101 @@ def collect_alignment_features(
             FeaturePanel("point features (paired voxels)", point_feats[keep], domain[keep], names))
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m m3net.viz.embedding", description=__doc__.split("\n\n")[0],
+@torch.no_grad()
+def alignment_panels(
+    models: Sequence[tuple[str, Any]],
+    batches: Iterable[Any],
+    dataset_names: Sequence[str],
+    image_maps: Callable[[Any], Optional[Tensor]],
+    image_title: str = "image features F_v at pairs",
+    min_depth: float = 1.0,
+    max_per_dataset: int = 600,
+    seed: int = 0,
+    device: str | torch.device = "cpu",
+) -> list[FeaturePanel]:
+    """The panels of the command: image features, F_vf (first model with a domain-aware module) and
+    each ``(title, model)``'s point features at the same paired voxels.
+
+    A model's point features are its backbone's voxel features through its ``feature_alignment``
+    projection head when it has one (F̂_p), else the backbone's. ``image_maps(batch)`` gives the
+    ``[Kt, C, h, w]`` maps of a batch (None: skip the batch). Row i of every panel is one voxel.
+    """
+    from m3net.data.cameras import point_pixel_pairs, pool_pairs_to_voxels, sample_pair_features
+
+    if not models:
+        raise ValueError("alignment_panels needs at least one model")
+    image_rows: list[Tensor] = []
+    fused_rows: list[Tensor] = []
+    point_rows: list[list[Tensor]] = [[] for _ in models]
+    domains: list[Tensor] = []
+    fusion_model = next((m for _, m in models if _alignment_head(m) is not None and _alignment_head(m).fusion is not None), None)
+    for batch in batches:
+        batch = batch.to(device)
+        maps = image_maps(batch)
+        if maps is None or maps.shape[0] == 0:
+            continue
+        pairs = point_pixel_pairs(batch, min_depth)
+        if pairs.point_index.numel() == 0:
+            continue
+        x, point2voxel = models[0][1].make_sparse_input(batch)
+        pooled = pool_pairs_to_voxels(sample_pair_features(maps, pairs, batch.image_hw), pairs.point_index, point2voxel)
+        image_rows.append(pooled.features.float().cpu())
+        for rows, (_, model) in zip(point_rows, models):
+            x_m, _ = model.make_sparse_input(batch)  # a fresh SparseTensor: no kernel maps shared between models
+            feats = model.backbone(x_m).feats
+            head = _alignment_head(model)
+            if head is not None:
+                feats = head.projection(feats)
+            rows.append(feats.index_select(0, pooled.voxel_index).float().cpu())
+        if fusion_model is not None:
+            fused = _alignment_head(fusion_model).fusion(maps, batch.camera_domain)
+            fused_pairs = sample_pair_features(fused, pairs, batch.image_hw)
+            fused_rows.append(pool_pairs_to_voxels(fused_pairs, pairs.point_index, point2voxel).features.float().cpu())
+        domains.append(batch.domain.index_select(0, x.coords[pooled.voxel_index, 0].long()).cpu())
+    if not image_rows:
+        raise ValueError("no point-pixel pairs in the given batches (do these datasets have cameras?)")
+    domain = torch.cat(domains).numpy()
+    rng = np.random.default_rng(seed)
+    keep = np.concatenate([rng.permutation(np.flatnonzero(domain == d))[:max_per_dataset] for d in range(len(dataset_names))])
+    keep.sort()
+    names = list(dataset_names)
+    panels = [FeaturePanel(image_title, torch.cat(image_rows).numpy()[keep], domain[keep], names)]
+    if fused_rows:
+        panels.append(FeaturePanel("F_vf (domain-aware module) at pairs", torch.cat(fused_rows).numpy()[keep], domain[keep], names))
+    for (title, _), rows in zip(models, point_rows):
+        panels.append(FeaturePanel(title, torch.cat(rows).numpy()[keep], domain[keep], names))
+    return panels
+
+
+def _alignment_head(model: Any) -> Any:
+    heads = getattr(model, "aux_heads", None)
+    return heads["feature_alignment"] if heads is not None and "feature_alignment" in heads else None
+
+
+def build_parser(prog: str = "python -m m3net.viz.embedding") -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("run", nargs="?", default=None, metavar="RUN_OR_CKPT", help="a trained run (or checkpoint)")
     parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="config overrides")
     parser.add_argument("--config", default=None, help="a preset / config file: an untrained model (before alignment)")
-    parser.add_argument("--out", default="features.png", help="PNG to write")
+    parser.add_argument("--out", default=None, help="PNG to write (default: <run>/features_<method>.png, else features.png)")
     parser.add_argument("--method", default="pca", choices=METHODS)
-    parser.add_argument("--image-features", default="rgb", choices=["rgb", "cache"],
-                        help="rgb: RGB-patch baseline (no encoder); cache: the batches' cached features")
-    parser.add_argument("--batches", type=int, default=6, help="training batches to draw features from")
+    parser.add_argument("--image-features", default="encoder", choices=["encoder", "rgb"],
+                        help="encoder: the run's image encoder or feature cache (model.image_encoder); "
+                             "rgb: RGB-patch baseline (no encoder)")
+    parser.add_argument("--batches", type=int, default=6, help="training batches (no augmentation) to draw features from")
     parser.add_argument("--max-per-dataset", type=int, default=600)
     parser.add_argument("--device", default="cpu")
     return parser
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_intermixed_args(argv)
-    from m3net.data.cameras import CameraLoader, CameraOptions
+def main(argv: Sequence[str] | None = None, prog: str = "python -m m3net.viz.embedding") -> int:
+    args = build_parser(prog).parse_intermixed_args(argv)
     from m3net.data.collate import collate_samples
     from m3net.data.sampler import JointDataset, MultiDatasetBatchSampler
+    from m3net.engine.data_setup import build_camera_loader
+    from m3net.models import build_model
+    from m3net.models.pixel_features import image_feature_source
 
     if args.run is not None and "=" in args.run:  # `--config X key=value` puts the first override here
         args.overrides.insert(0, args.run)
@@ -198,37 +276,55 @@ def main(argv: Sequence[str] | None = None) -> int:
         from m3net.engine.inference import load_run
 
         run = load_run(args.run, args.overrides, device=args.device, generate=True)
-        cfg, setup, model = run.cfg, run.setup, run.model
+        cfg, setup, trained = run.cfg, run.setup, run.model
+        step = run.progress.get("global_step", "?")
     else:
         from m3net.config import load_config
         from m3net.engine.data_setup import build_data_setup
-        from m3net.models import build_model
 
         cfg = load_config(args.config, args.overrides)
         setup = build_data_setup(cfg)
-        model = build_model(cfg.model, torch.as_tensor(setup.class_masks, dtype=torch.bool), cfg=cfg,
-                            dataset_names=setup.names, unified_names=setup.unified_names).to(args.device)
-    model.eval()
-    if args.image_features == "cache":
-        print("error: --image-features cache needs the feature cache of the encoders branch (integration round)",
-              file=sys.stderr)
-        return 2
-    input_hw = cfg.cameras.input_hw or [224, 224]
-    loader = CameraLoader(CameraOptions.from_config(cfg.cameras, input_hw=input_hw))
+        trained, step = None, None
+    torch.manual_seed(int(cfg.experiment.seed))
+    initial = build_model(cfg.model, torch.as_tensor(setup.class_masks, dtype=torch.bool), cfg=cfg,
+                          dataset_names=setup.names, unified_names=setup.unified_names).to(args.device).eval()
+    models = [("point features before alignment (fresh init)" if trained is not None else
+               f"point features (untrained {args.config})", initial)]
+    if trained is not None:
+        models.append((f"point features after alignment (step {step})", trained.eval()))
+
+    if args.image_features == "rgb":
+        cam_cfg = {**cfg.to_dict(), "model": {**cfg.model.to_dict(), "image_encoder": {**cfg.model.image_encoder.to_dict(),
+                                                                                        "feature_cache": None}}}
+        image_title, encode = "RGB patches at pairs (no encoder)", lambda b: rgb_patch_features(b.images)
+    else:
+        cam_cfg = cfg.to_dict()
+        source = image_feature_source(cfg.model.image_encoder)
+        image_title = f"image features F_v at pairs ({source.description.split(',')[0]})"
+        pixels = getattr(models[-1][1], "aux_heads", {})
+        if "pixels" in pixels:
+            encode = pixels["pixels"].image_maps
+        else:
+            from m3net.models.pixel_features import PixelFeatureHead
+
+            encode = PixelFeatureHead(source).image_maps
+    loader = build_camera_loader(cam_cfg, log=lambda message: print(message))
     # Training pipeline without augmentation: clip box, ground offsets and point cap as in training.
-    joint = setup.joint_dataset(cfg.data.train_split, train=True, aug_cfg=None, max_points=cfg.data.max_points)
+    joint = setup.joint_dataset(cfg.data.train_split, train=True, aug_cfg=None, max_points=cfg.data.max_points, cameras=None)
     dataset = JointDataset(joint.domains, joint.feature_keys, cameras=loader)
     sampler = MultiDatasetBatchSampler(dataset.sizes, [1.0] * len(dataset.sizes), batch_size=2,
                                        iters_per_epoch=args.batches, seed=int(cfg.experiment.seed))
     batches = (collate_samples([dataset[key] for key in keys]) for keys in sampler)
-    image_panel, point_panel = collect_alignment_features(
-        model, batches, setup.names, image_encoder=rgb_patch_features, min_depth=float(cfg.cameras.min_depth),
-        max_per_dataset=args.max_per_dataset, seed=int(cfg.experiment.seed), device=args.device)
-    image_panel.title = "RGB patches at pairs (no encoder)"
-    source = f"checkpoint {args.run}" if args.run else f"untrained {args.config}"
-    path = plot_feature_embeddings([image_panel, point_panel], args.out, args.method, int(cfg.experiment.seed),
-                                   title=f"{args.method.upper()} by dataset - {source}")
-    counts = ", ".join(f"{name} {int((point_panel.dataset == d).sum())}" for d, name in enumerate(setup.names))
+    panels = alignment_panels(models, batches, setup.names, encode, image_title, float(cfg.cameras.min_depth),
+                              args.max_per_dataset, int(cfg.experiment.seed), args.device)
+    out = args.out
+    if out is None:
+        out = (Path(args.run) if Path(args.run).is_dir() else Path(args.run).parent) / f"features_{args.method}.png" \
+            if args.run is not None else "features.png"
+    source_text = f"checkpoint {args.run}" if args.run else f"untrained {args.config}"
+    path = plot_feature_embeddings(panels, out, args.method, int(cfg.experiment.seed),
+                                   title=f"{args.method.upper()} by dataset - {source_text} (synthetic data unless roots are set)")
+    counts = ", ".join(f"{name} {int((panels[0].dataset == d).sum())}" for d, name in enumerate(setup.names))
     print(f"wrote {path} (voxels per dataset: {counts})")
     return 0
 

@@ -1,0 +1,131 @@
+"""Feature-space alignment wired into training, on a tiny SYNTHETIC benchmark: the trainer with
+cameras and the stand-in encoder, per-term logs, checkpoints without the frozen encoder, exact
+resume, the feature cache in the data path (and its refusal of another encoder's cache), and
+`m3net-viz tsne RUN`."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+import m3net  # noqa: F401
+from m3net.config import load_config
+
+DF = ("cameras.enabled=true", "feature_alignment.enabled=true", "model.image_encoder.input_hw=[48, 96]",
+      "data.datasets=[semantickitti, nuscenes]")
+
+
+@pytest.fixture(scope="module")
+def df_overrides(tmp_path_factory) -> list[str]:
+    from tests.conftest import tiny_run_overrides
+
+    return tiny_run_overrides(tmp_path_factory.mktemp("synthetic_df"), num_train=2, half_extent=15, voxel=0.5,
+                              max_points=3000, extra=DF)
+
+
+@pytest.fixture(scope="module")
+def df_run(df_overrides, tmp_path_factory) -> Path:
+    from m3net.engine import Trainer
+
+    cfg = load_config("quickstart-df", [*df_overrides, f"experiment.output_dir={tmp_path_factory.mktemp('runs')}"])
+    trainer = Trainer(cfg)
+    trainer.train()
+    return trainer.run_dir
+
+
+def test_df_run_logs_every_term_and_checkpoints_without_the_encoder(df_run):
+    log = (df_run / "train.log").read_text()
+    assert "loss_cma=" in log and "loss_v2p=" in log and "loss_cross_entropy=" in log
+    assert "standin-patchstats" in log and "NOT CLIP or SAM" in log  # the run log says what the encoder is
+    records = [json.loads(line) for line in (df_run / "metrics.jsonl").read_text().splitlines()]
+    train = [r for r in records if r.get("type") == "train"]
+    assert train and all(0.0 < r["loss_cma"] < 2.0 and 0.0 < r["loss_v2p"] < 2.0 for r in train)
+    state = torch.load(df_run / "checkpoints" / "last.pt", map_location="cpu", weights_only=True)
+    keys = list(state["model"])
+    assert any(k.startswith("aux_heads.feature_alignment.projection") for k in keys)
+    assert any(k.startswith("aux_heads.feature_alignment.fusion") for k in keys)
+    assert not any("pixels" in k or "encoder" in k for k in keys)
+
+
+class _Stop(Exception):
+    pass
+
+
+def test_df_resume_after_interruption_matches_uninterrupted_run(df_overrides, tmp_path):
+    from m3net.engine import Hook, Trainer
+
+    class StopAt(Hook):
+        def after_iter(self, trainer, outputs):
+            if trainer.global_step == 3:
+                trainer.save("last.pt")
+                raise _Stop
+
+    cfg = load_config("quickstart-df", [*df_overrides, f"experiment.output_dir={tmp_path}", "train.epochs=2"])
+    straight = Trainer(cfg)
+    straight.train()
+    interrupted = Trainer(cfg, extra_hooks=[StopAt()])
+    with pytest.raises(_Stop):
+        interrupted.train()
+    resumed = Trainer(cfg, resume=interrupted.run_dir / "checkpoints" / "last.pt")
+    assert resumed.global_step == 3
+    resumed.train()
+    a, b = straight.model.state_dict(), resumed.model.state_dict()
+    assert a.keys() == b.keys()
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], msg=key)
+
+
+def test_feature_cache_feeds_training_and_another_encoders_cache_is_refused(df_overrides, tmp_path):
+    from m3net.data.feature_cache import FeatureCache, FeatureCacheMismatch, build_feature_cache
+    from m3net.engine import Trainer
+    from m3net.engine.data_setup import build_camera_loader, build_data_setup
+    from m3net.models.encoders import build_image_encoder
+
+    cfg = load_config("quickstart-df", [*df_overrides, f"experiment.output_dir={tmp_path / 'runs'}"])
+    encoder = build_image_encoder(cfg.model.image_encoder)
+    cache = FeatureCache.create(tmp_path / "cache", encoder)
+    setup = build_data_setup(cfg)
+    for name in setup.names:
+        build_feature_cache(setup.reader(name, "train"), name, setup.roots[name], encoder, cache, progress=False,
+                            log=lambda m: None)
+    cached = load_config("quickstart-df", [*df_overrides, f"experiment.output_dir={tmp_path / 'runs'}",
+                                           f"model.image_encoder.feature_cache={tmp_path / 'cache'}"])
+    trainer = Trainer(cached)
+    batch = next(iter(trainer.loader))
+    assert batch.images is None and batch.image_features is not None and batch.image_features.dtype == torch.float16
+    assert batch.image_features.shape[1:] == (16, 3, 6)
+    logged = trainer.train_step(batch)
+    assert 0.0 < logged["loss_cma"] < 2.0
+    assert trainer.model.aux_heads["pixels"].encoder is None  # no encoder built: the cache is the source
+    trainer.close()
+    # A cache written by another encoder (here: the stand-in with another cell size) is refused.
+    other = load_config("quickstart-df", [*df_overrides, "model.image_encoder.patch=8",
+                                          f"model.image_encoder.feature_cache={tmp_path / 'cache'}"])
+    with pytest.raises(FeatureCacheMismatch, match="standin-patchstats-v1-p16"):
+        build_camera_loader(other, log=lambda m: None)
+    letterbox = load_config("quickstart-df", [*df_overrides, "cameras.resize=letterbox",
+                                              f"model.image_encoder.feature_cache={tmp_path / 'cache'}"])
+    with pytest.raises(ValueError, match="stretch"):
+        build_camera_loader(letterbox, log=lambda m: None)
+    mismatch = load_config("quickstart-df", [*df_overrides, "cameras.input_hw=[64, 64]"])
+    with pytest.raises(ValueError, match="input_hw"):
+        build_camera_loader(mismatch, log=lambda m: None)
+
+
+def test_viz_tsne_writes_a_png_of_a_run(df_run, capsys):
+    import re
+
+    from PIL import Image
+
+    from m3net.cli.viz import main
+
+    out = df_run / "tsne.png"
+    assert main(["tsne", str(df_run), "--out", str(out), "--batches", "2", "--max-per-dataset", "40"]) == 0
+    printed = capsys.readouterr().out
+    counts = [int(n) for n in re.findall(r"(?:semantickitti|nuscenes) (\d+)", printed)]
+    assert len(counts) == 2 and min(counts) > 0 and max(counts) <= 40
+    with Image.open(out) as img:  # five panels side by side: F_v, F_vf, before, after
+        assert img.format == "PNG" and img.size[0] > 3 * img.size[1]
+    assert main(["umap", str(df_run)]) == 2

@@ -18,11 +18,8 @@ DF = ("cameras.enabled=true", "feature_alignment.enabled=true", "model.image_enc
 
 
 @pytest.fixture(scope="module")
-def df_overrides(tmp_path_factory) -> list[str]:
-    from tests.conftest import tiny_run_overrides
-
-    return tiny_run_overrides(tmp_path_factory.mktemp("synthetic_df"), num_train=2, half_extent=15, voxel=0.5,
-                              max_points=3000, extra=DF)
+def df_overrides(tiny_overrides) -> list[str]:
+    return [*tiny_overrides, *DF]  # the session's tiny SYNTHETIC benchmark, cameras and feature alignment on
 
 
 @pytest.fixture(scope="module")
@@ -58,18 +55,18 @@ def test_df_resume_after_interruption_matches_uninterrupted_run(df_overrides, tm
 
     class StopAt(Hook):
         def after_iter(self, trainer, outputs):
-            if trainer.global_step == 3:
+            if trainer.global_step == 2:
                 trainer.save("last.pt")
                 raise _Stop
 
-    cfg = load_config("quickstart-df", [*df_overrides, f"experiment.output_dir={tmp_path}", "train.epochs=2"])
+    cfg = load_config("quickstart-df", [*df_overrides, f"experiment.output_dir={tmp_path}", "train.iters_per_epoch=3"])
     straight = Trainer(cfg)
     straight.train()
     interrupted = Trainer(cfg, extra_hooks=[StopAt()])
     with pytest.raises(_Stop):
         interrupted.train()
     resumed = Trainer(cfg, resume=interrupted.run_dir / "checkpoints" / "last.pt")
-    assert resumed.global_step == 3
+    assert resumed.global_step == 2
     resumed.train()
     a, b = straight.model.state_dict(), resumed.model.state_dict()
     assert a.keys() == b.keys()
@@ -114,18 +111,20 @@ def test_feature_cache_feeds_training_and_another_encoders_cache_is_refused(df_o
         build_camera_loader(mismatch, log=lambda m: None)
 
 
-def test_viz_tsne_writes_a_png_of_a_run(df_run, capsys):
+def test_viz_writes_a_png_of_a_run(df_run, capsys):
+    """`m3net-viz pca RUN` (t-SNE takes the same path with method tsne; embed_2d's t-SNE is tested in
+    test_feature_alignment.py)."""
     import re
 
     from PIL import Image
 
     from m3net.cli.viz import main
 
-    out = df_run / "tsne.png"
-    assert main(["tsne", str(df_run), "--out", str(out), "--batches", "2", "--max-per-dataset", "40"]) == 0
+    assert main(["pca", str(df_run), "--batches", "1", "--max-per-dataset", "40"]) == 0
+    out = df_run / "features_pca.png"  # the default output: inside the run folder
     printed = capsys.readouterr().out
     counts = [int(n) for n in re.findall(r"(?:semantickitti|nuscenes) (\d+)", printed)]
     assert len(counts) == 2 and min(counts) > 0 and max(counts) <= 40
-    with Image.open(out) as img:  # five panels side by side: F_v, F_vf, before, after
+    with Image.open(out) as img:  # four panels side by side: F_v, F_vf, before, after
         assert img.format == "PNG" and img.size[0] > 3 * img.size[1]
     assert main(["umap", str(df_run)]) == 2

@@ -273,7 +273,7 @@ def main(argv: Sequence[str] | None = None, prog: str = "python -m m3net.viz.emb
         print("error: give a run folder / checkpoint or --config PRESET (not both)", file=sys.stderr)
         return 2
     if args.run is not None:
-        from m3net.engine.inference import load_run
+        from m3net.engine.loaded_run import load_run
 
         run = load_run(args.run, args.overrides, device=args.device, generate=True)
         cfg, setup, trained = run.cfg, run.setup, run.model

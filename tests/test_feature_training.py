@@ -128,3 +128,17 @@ def test_viz_writes_a_png_of_a_run(df_run, capsys):
     with Image.open(out) as img:  # four panels side by side: F_v, F_vf, before, after
         assert img.format == "PNG" and img.size[0] > 3 * img.size[1]
     assert main(["umap", str(df_run)]) == 2
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+def test_df_training_steps_on_cuda_with_amp(df_overrides, tmp_path):
+    from m3net.engine import Trainer
+
+    cfg = load_config("quickstart-df", [*df_overrides, f"experiment.output_dir={tmp_path}", "experiment.device=cuda",
+                                        "train.amp=true"])
+    trainer = Trainer(cfg)
+    for batch in trainer.loader:
+        logged = trainer.train_step(batch)
+        assert 0.0 < logged["loss_cma"] < 2.0 and 0.0 <= logged["loss_v2p"] < 2.0
+    assert trainer.model.aux_heads["pixels"].encoder.device.type == "cuda"
+    trainer.close()

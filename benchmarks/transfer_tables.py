@@ -14,7 +14,7 @@ Everything is SYNTHETIC (m3net-synth): the numbers test the pipeline and compare
 equal footing; they say nothing about real-data accuracy.
 
     python benchmarks/transfer_tables.py --scale tiny --device cpu            # CPU, 1 thread per job
-    python benchmarks/transfer_tables.py --scale gpu --device cuda --jobs 6   # one H100, 16 cores
+    python benchmarks/transfer_tables.py --scale gpu --device cuda --jobs 6   # one H100, 16 cores (RESULTS.md: the run.sh call)
 
 Resumable: rerun the same command; finished cells come from ``--json`` (default
 ``benchmarks/transfer_tables_<scale>.json``), finished runs from their folders under ``--workdir``,

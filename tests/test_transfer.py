@@ -197,3 +197,18 @@ def test_tiny_finetune_from_a_run(tiny_run, tiny_overrides, tmp_path):
     assert len(trainer.train_set.domains[0].dataset) == 2
     after = load_checkpoint(run / "checkpoints" / "last.pt")
     assert after["meta"]["names"] == ["semanticposs"] and not torch.equal(after["model"][key], source[key])
+
+
+@pytest.mark.parametrize("scale", ["tiny", "gpu"])
+def test_transfer_tables_driver_configs_resolve(scale, tmp_path, capsys):
+    """Every training the benchmark driver would start is a valid config (nothing is trained)."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parent.parent / "benchmarks" / "transfer_tables.py"
+    spec = importlib.util.spec_from_file_location("transfer_tables", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    assert module.main(["--scale", scale, "--dry-run", "--workdir", str(tmp_path), "--json", str(tmp_path / "t.json")]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 4 + 2 * 3 * 2  # 4 source runs; 2 targets x 3 budgets x (m3net-data, scratch)
+    assert sum("model.init=" in line for line in lines) == 6 and sum("data.label_budget=1%" in line for line in lines) == 4

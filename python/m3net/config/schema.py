@@ -129,6 +129,21 @@ RULES: dict[str, Rule] = {
     "data.max_points": integer(1).or_null("all points"),
     "data.num_workers": integer(0),
     "data.eval_max_scans": integer(1).or_null("all scans"),
+    "cameras.input_hw": list_of(integer(1), length=2).or_null("the image encoder's input_hw"),
+    "cameras.resize": one_of("stretch", "letterbox"),
+    "cameras.datasets": list_of(STRING, min_length=1).or_null("every dataset with cameras"),
+    "cameras.missing_images": one_of("error", "skip"),
+    "cameras.min_depth": number(0),
+    "feature_alignment.weights.cma": number(0),
+    "feature_alignment.weights.v2p": number(0),
+    "feature_alignment.level": one_of("voxel", "pair"),
+    "feature_alignment.projection.channels": integer(1).or_null("the image features' channels"),
+    "feature_alignment.projection.hidden": integer(1).or_null("one Linear layer"),
+    "feature_alignment.domain_aware.other_datasets": one_of("mean", "zeros"),
+    "feature_alignment.domain_aware.softmax_over": one_of("channels", "datasets"),
+    "feature_alignment.domain_aware.reduction": integer(1),
+    "feature_alignment.domain_aware.hidden": integer(1).or_null("c"),
+    "feature_alignment.domain_aware.feature_hw": list_of(integer(1), length=2).or_null("the encoder's size"),
     "augment.rotate_z.p": UNIT,
     "augment.rotate_z.range": ordered_pair(number()),
     "augment.scale.range": ordered_pair(number(), low_above=0),
@@ -173,7 +188,23 @@ RULES: dict[str, Rule] = {
     "eval.absent_classes": one_of("official", "exclude", "zero"),
     "eval.tta.scales": list_of(POSITIVE, min_length=1),
     "eval.tta.flips": list_of(FLIP, min_length=1),
+    # transfer fine-tuning (m3net.engine.transfer, m3net.data.budgets)
+    "model.init": STRING.or_null("random initialisation"),
+    "data.label_budget": Rule("full, half, a percentage such as 10% or 1%, or a fraction in (0, 1]", lambda v: _budget_ok(v)),
+    "data.label_budget_seed": integer(0),
+    "transfer.bn_init": STRING,
+    "transfer.head_init": one_of("by_name", "fresh"),
 }
+
+
+def _budget_ok(value: Any) -> bool:
+    from m3net.data.budgets import budget_fraction
+
+    try:
+        budget_fraction(value)
+    except ValueError:
+        return False
+    return True
 
 
 def _type_rule(default: Any) -> Rule | None:

@@ -17,6 +17,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 import torch
 
+from m3net.data.budgets import budget_fraction, reader_budget
 from m3net.data.datasets import dataset_info
 from m3net.data.sampler import DomainSpec, JointDataset
 from m3net.data.transforms import build_transforms
@@ -25,6 +26,7 @@ from m3net.data.ground import GROUND_MODES, PERCENTILE_REFUSED, estimate_dataset
 __all__ = [
     "DataSetup",
     "DatasetRootError",
+    "build_camera_loader",
     "build_data_setup",
     "ensure_synthetic_data",
     "resolve_point_range",
@@ -62,18 +64,25 @@ def _per_dataset(section: Any, name: str) -> Any:
 
 
 SYNTHETIC_DATASETS = ("semantickitti", "nuscenes", "waymo")
+# Transfer-learning targets with a synthetic sensor (LiDAR only), generated in their own folder
+# ``<synthetic root>-transfer`` so the three-sensor benchmark folders stay as they are.
+SYNTHETIC_TRANSFER_DATASETS = ("semanticposs", "synlidar")
 
 
-def synthetic_root(data_cfg: Mapping[str, Any]) -> Path:
+def synthetic_root(data_cfg: Mapping[str, Any], transfer: bool = False) -> Path:
     """The folder of the synthetic benchmark this config asks for.
 
     ``<data.synthetic.root>/train<N>-val<M>-seed<S>[-img]`` (``$M3NET_SYNTHETIC_ROOT`` replaces the
     base folder): one folder per generation setting, so changing scan counts never mixes data.
+    ``transfer=True``: the folder of the synthetic transfer sensors (``...-transfer``, no images).
     """
     syn = data_cfg["synthetic"]
     base = Path(os.environ.get("M3NET_SYNTHETIC_ROOT") or syn["root"]).expanduser()
+    stem = f"train{int(syn['num_train'])}-val{int(syn['num_val'])}-seed{int(syn['seed'])}"
+    if transfer:
+        return base / f"{stem}-transfer"
     images = "-img" if syn.get("with_images", False) else ""
-    return base / f"train{int(syn['num_train'])}-val{int(syn['num_val'])}-seed{int(syn['seed'])}{images}"
+    return base / f"{stem}{images}"
 
 
 def ensure_synthetic_data(data_cfg: Mapping[str, Any], datasets: Sequence[str], log=print) -> Path:
@@ -81,15 +90,27 @@ def ensure_synthetic_data(data_cfg: Mapping[str, Any], datasets: Sequence[str], 
 
     The three synthetic sensors are always generated together, in a temporary folder renamed into
     place at the end: an interrupted generation never leaves a half-written benchmark behind, and
-    ``synthetic_meta.json`` (written last by the generator) marks a complete one.
+    ``synthetic_meta.json`` (written last by the generator) marks a complete one. The transfer
+    sensors (SemanticPOSS, SynLiDAR) are generated the same way, together, in
+    ``synthetic_root(data_cfg, transfer=True)``. Returns the three-sensor folder (or the transfer
+    folder when only transfer datasets are asked for).
     """
-    unsupported = sorted(set(datasets) - set(SYNTHETIC_DATASETS))
+    unsupported = sorted(set(datasets) - set(SYNTHETIC_DATASETS) - set(SYNTHETIC_TRANSFER_DATASETS))
     if unsupported:
         raise DatasetRootError(
             f"no synthetic generator for {unsupported}: set data.roots.<dataset>=/path/to/dataset "
-            f"(synthetic data exists for {', '.join(SYNTHETIC_DATASETS)})"
+            f"(synthetic data exists for {', '.join(SYNTHETIC_DATASETS + SYNTHETIC_TRANSFER_DATASETS)})"
         )
-    root = synthetic_root(data_cfg)
+    result = None
+    if set(datasets) & set(SYNTHETIC_TRANSFER_DATASETS):
+        result = _ensure_group(data_cfg, SYNTHETIC_TRANSFER_DATASETS, synthetic_root(data_cfg, transfer=True), False, log)
+    if set(datasets) & set(SYNTHETIC_DATASETS) or result is None:
+        syn = data_cfg["synthetic"]
+        result = _ensure_group(data_cfg, SYNTHETIC_DATASETS, synthetic_root(data_cfg), bool(syn.get("with_images", False)), log)
+    return result
+
+
+def _ensure_group(data_cfg: Mapping[str, Any], group: Sequence[str], root: Path, with_images: bool, log) -> Path:
     if (root / "synthetic_meta.json").is_file():
         return root
     syn = data_cfg["synthetic"]
@@ -100,13 +121,14 @@ def ensure_synthetic_data(data_cfg: Mapping[str, Any], datasets: Sequence[str], 
         )
     from m3net.data.synthetic import generate
 
-    log(f"generating the synthetic benchmark ({syn['num_train']} train + {syn['num_val']} val scans per sensor) in {root}")
+    log(f"generating the synthetic benchmark {', '.join(group)} ({syn['num_train']} train + {syn['num_val']} val scans "
+        f"per sensor) in {root}")
     start = time.perf_counter()
     root.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{root.name}.", dir=root.parent))
     try:
-        generate(staging, datasets=SYNTHETIC_DATASETS, num_train=int(syn["num_train"]), num_val=int(syn["num_val"]),
-                 seed=int(syn["seed"]), with_images=bool(syn.get("with_images", False)))
+        generate(staging, datasets=tuple(group), num_train=int(syn["num_train"]), num_val=int(syn["num_val"]),
+                 seed=int(syn["seed"]), with_images=with_images)
         try:
             os.replace(staging, root)
         except OSError:  # someone else finished first (or left an incomplete folder)
@@ -123,7 +145,7 @@ def ensure_synthetic_data(data_cfg: Mapping[str, Any], datasets: Sequence[str], 
 def _dataset_root(data_cfg: Mapping[str, Any], name: str, check: bool = True) -> tuple[Path, bool]:
     configured = (data_cfg.get("roots") or {}).get(name)
     if configured is None:
-        return synthetic_root(data_cfg) / name, True
+        return synthetic_root(data_cfg, transfer=name in SYNTHETIC_TRANSFER_DATASETS) / name, True
     root = Path(str(configured)).expanduser()
     if check and not root.is_dir():
         raise DatasetRootError(f"data.roots.{name} = {configured!r}: directory does not exist")
@@ -165,7 +187,24 @@ class DataSetup:
     to_unified: dict[str, np.ndarray]
     class_names: dict[str, list[str]]
     label_space: Any = field(default=None, repr=False)
+    label_budget: Any = "full"  # data.label_budget: the share of labelled training frames (m3net.data.budgets)
+    label_budget_seed: int = 0
+    # (dataset, split) -> (kept frame names, frames in the split) of every budgeted training reader
+    budget_lists: dict[tuple[str, str], tuple[list[str], int]] = field(default_factory=dict, repr=False)
+    # The resolved config, when cameras.enabled: training samples then carry their cameras
+    # (:meth:`camera_loader`, built on first use so evaluation never opens images or caches).
+    camera_cfg: Mapping[str, Any] | None = field(default=None, repr=False)
+    log: Any = field(default=None, repr=False)
     _readers: dict[tuple[str, str], Any] = field(default_factory=dict, repr=False)
+    _cameras: Any = field(default=None, repr=False)
+
+    def camera_loader(self) -> Any:
+        """The training :class:`~m3net.data.cameras.CameraLoader` (None unless ``cameras.enabled``)."""
+        if self.camera_cfg is None:
+            return None
+        if self._cameras is None:
+            self._cameras = build_camera_loader(self.camera_cfg, log=self.log or (lambda message: None))
+        return self._cameras
 
     def reader(self, name: str, split: str) -> Any:
         """The ``split`` reader of dataset ``name`` (a ``Dataset[Scan]``), built once per run."""
@@ -175,17 +214,25 @@ class DataSetup:
         return self._readers[key]
 
     def joint_dataset(self, split: str | None, train: bool, aug_cfg: Mapping | None = None, max_points: int | None = None,
-                      mix3d_p: float = 0.0, max_scans: int | None = None) -> JointDataset:
+                      mix3d_p: float = 0.0, max_scans: int | None = None, cameras: Any = "auto") -> JointDataset:
         """A :class:`JointDataset` over ``split`` of every dataset, with train or eval transforms.
 
         ``split=None``: no readers, only the per-dataset pipelines (turning given scans into samples).
+        ``cameras``: a CameraLoader, None (points only) or ``auto`` (training sets get
+        :meth:`camera_loader` when ``cameras.enabled``; evaluation sets none).
         """
+        if isinstance(cameras, str) and cameras == "auto":
+            cameras = self.camera_loader() if train else None
         domains = []
         for name in self.names:
             reader = None if split is None else self.reader(name, split)
             if train and reader is not None and len(reader) == 0:
                 raise DatasetRootError(f"dataset {name!r} has no scans in split {split!r} under {self.roots[name]}; "
                                        f"expected layout: {dataset_info(name).layout}")
+            if train and reader is not None and budget_fraction(self.label_budget) < 1.0:
+                indices, kept = reader_budget(name, reader, self.label_budget, self.label_budget_seed)
+                self.budget_lists[(name, split)] = (kept, len(reader))
+                reader = torch.utils.data.Subset(reader, indices)
             if reader is not None and max_scans is not None and len(reader) > max_scans:
                 reader = torch.utils.data.Subset(reader, range(int(max_scans)))
             transform = build_transforms(
@@ -197,7 +244,15 @@ class DataSetup:
                 train=train,
             )
             domains.append(DomainSpec(name, reader, transform, self.voxel_sizes[name], self.to_unified[name]))
-        return JointDataset(domains, self.feature_keys, mix3d_p=mix3d_p if train else 0.0)
+        return JointDataset(domains, self.feature_keys, mix3d_p=mix3d_p if train else 0.0, cameras=cameras)
+
+    def write_budget_lists(self, folder: Path) -> list[Path]:
+        """``<folder>/label_budget/<dataset>-<split>.txt`` for every budgeted training reader."""
+        from m3net.data.budgets import write_budget_list
+
+        return [write_budget_list(Path(folder) / "label_budget" / f"{name}-{split}.txt", name, split, self.label_budget,
+                                  self.label_budget_seed, kept, total)
+                for (name, split), (kept, total) in self.budget_lists.items()]
 
     def unified_to_local(self) -> torch.Tensor:
         """``[D, K]`` int64: dataset train id of each unified class (-1 where the dataset lacks it)."""
@@ -294,10 +349,49 @@ def build_data_setup(cfg: Mapping[str, Any], meta: Mapping[str, Any] | None = No
         to_unified={n: np.asarray(space.dataset_to_unified[n], dtype=np.int64) for n in names},
         class_names={n: list(space.label_maps[n].class_names) for n in names},
         label_space=space,
+        label_budget=data_cfg.get("label_budget", "full"),
+        label_budget_seed=int(data_cfg.get("label_budget_seed", 0)),
     )
     if not meta:  # estimating offsets from data reads the train split with the run's own readers
         setup.ground_offsets, setup.ground_per_scan = _ground_offsets(data_cfg, setup)
+    if (cfg.get("cameras") or {}).get("enabled", False):
+        setup.camera_cfg, setup.log = cfg, log
     return setup
+
+
+def build_camera_loader(cfg: Mapping[str, Any], log=print) -> Any:
+    """The :class:`~m3net.data.cameras.CameraLoader` of ``cfg`` (``cameras`` + ``model.image_encoder``).
+
+    Images are resized to the image encoder's ``input_hw``. With ``model.image_encoder.feature_cache``
+    the samples carry the cached maps instead of images; the cache is opened with the configured
+    encoder's fingerprint and refused (``FeatureCacheMismatch``) when another encoder wrote it.
+    """
+    from m3net.data.cameras import CameraLoader, CameraOptions
+
+    cam_cfg = cfg["cameras"]
+    enc_cfg = cfg["model"]["image_encoder"]
+    encoder_hw = [int(v) for v in enc_cfg["input_hw"]]
+    if cam_cfg.get("input_hw") is not None and [int(v) for v in cam_cfg["input_hw"]] != encoder_hw:
+        raise ValueError(f"cameras.input_hw={list(cam_cfg['input_hw'])} differs from model.image_encoder.input_hw="
+                         f"{encoder_hw}: the encoder takes images of its own input size; set cameras.input_hw=null")
+    features = None
+    if enc_cfg.get("feature_cache"):
+        if str(cam_cfg.get("resize", "stretch")) != "stretch":
+            raise ValueError("model.image_encoder.feature_cache holds features of whole images stretched to input_hw "
+                             f"(m3net-cache-features); cameras.resize={cam_cfg.get('resize')!r} needs online encoding "
+                             "(feature_cache=null) or cameras.resize=stretch")
+        from m3net.data.feature_cache import FeatureCache
+        from m3net.models.encoders import image_encoder_fingerprint
+
+        features = FeatureCache(str(enc_cfg["feature_cache"]), image_encoder_fingerprint(enc_cfg))
+    options = CameraOptions.from_config(cam_cfg, input_hw=encoder_hw)
+    from m3net.models.pixel_features import image_feature_source
+
+    source = image_feature_source(enc_cfg)
+    which = "every dataset with cameras" if options.datasets is None else ", ".join(options.datasets)
+    log(f"cameras: {which}, images resized to {options.input_hw[0]}x{options.input_hw[1]} ({options.resize}); "
+        f"image features: {source.description}")
+    return CameraLoader(options, features)
 
 
 def _reader(name: str, root: str, split: str) -> Any:

@@ -1,5 +1,9 @@
 """``m3net-eval RUN_OR_CKPT``: per-dataset mIoU / mAcc / per-class IoU of a trained model.
 
+Writes, besides the table, one confusion-matrix PNG per dataset and its JSON (counts) into
+``<run>/eval/<checkpoint>[-tta]/`` (``--out DIR`` elsewhere, ``--no-confusion`` not at all) and shows
+progress per dataset (a bar on a terminal, plain lines in a redirected log).
+
 Examples::
 
     m3net-eval runs/quickstart-20250101-120000
@@ -19,7 +23,11 @@ def build_parser() -> argparse.ArgumentParser:
         prog="m3net-eval",
         description="Evaluate a trained m3net model on the validation split of each of its datasets.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog=__doc__.split("Examples::", 1)[1],
+        epilog=__doc__.split("Writes, besides the table, one confusion-matrix PNG per dataset and its JSON (counts) into
+``<run>/eval/<checkpoint>[-tta]/`` (``--out DIR`` elsewhere, ``--no-confusion`` not at all) and shows
+progress per dataset (a bar on a terminal, plain lines in a redirected log).
+
+Examples::", 1)[1],
     )
     parser.add_argument("run", metavar="RUN_OR_CKPT", help="a run folder (uses best.pt, else last.pt) or a checkpoint file")
     parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="overrides of the stored config (data roots, eval.*)")
@@ -28,6 +36,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--device", default=None, help="cpu | cuda | auto (default: the run's experiment.device)")
     parser.add_argument("--json", default=None, metavar="PATH", help="also write the scores as JSON")
     parser.add_argument("--no-per-class", action="store_true", help="only the per-dataset summary table")
+    parser.add_argument("--out", default=None, metavar="DIR",
+                        help="folder for the confusion matrices (default: <run>/eval/<checkpoint>[-tta])")
+    parser.add_argument("--no-confusion", action="store_true", help="do not write the confusion-matrix PNG / JSON")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar / lines")
     return parser
 
 
@@ -41,12 +53,28 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         overrides = list(args.overrides) + (["eval.tta.enabled=true"] if args.tta else [])
         run = load_run(args.run, overrides, device=args.device)
+        from pathlib import Path
+
+        from m3net._progress import progress
+
         evaluator = run.evaluator(args.split)
-        scores, seconds = evaluator.evaluate()
         views = len(evaluator.views)
+        show = (lambda it, desc, total: progress(it, total=total, desc=desc + (f" ({views} TTA views)" if views > 1 else ""),
+                                                 unit="batches")) if not args.no_progress else None
+        scores, seconds = evaluator.evaluate(show)
         print(f"checkpoint {run.checkpoint_path} (step {run.progress.get('global_step', '?')}), "
               f"{views} view(s){' (TTA)' if views > 1 else ''}, {seconds:.1f} s")
         print(format_scores_table(scores, per_class=not args.no_per_class))
+        if not args.no_confusion:
+            from m3net.viz import write_confusion_matrix
+
+            ckpt = Path(run.checkpoint_path).resolve()
+            run_dir = ckpt.parent.parent if ckpt.parent.name == "checkpoints" else ckpt.parent
+            out = Path(args.out) if args.out else run_dir / "eval" / (ckpt.stem + ("-tta" if views > 1 else ""))
+            for name, matrix in evaluator.last_matrices.items():
+                figure = write_confusion_matrix(matrix, evaluator.class_names[name], out / f"confusion_{name}.png",
+                                                title=f"{name} {args.split or run.cfg.data.val_split}: {ckpt.name}")
+                print(f"confusion matrix -> {figure.png} (+ {figure.json.name})")
         if args.json:
             payload = {"checkpoint": str(run.checkpoint_path), "tta_views": views, "datasets": {k: v.to_dict() for k, v in scores.items()}}
             with open(args.json, "w") as handle:

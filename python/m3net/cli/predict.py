@@ -1,20 +1,35 @@
-"""``m3net-predict CKPT SCAN_FILE --dataset NAME``: label one scan, write it in the dataset's format.
+"""``m3net-predict CKPT INPUT --dataset NAME``: label one scan, a folder of scans or a whole split,
+written in the dataset's submission format.
 
-Outputs (in ``--out``, default next to nothing: ``./predictions``):
+INPUT is a scan file, a folder of scan files (``sequences/08``, ``sequences/08/velodyne``, a folder
+of ``.pcd.bin`` files, a Waymo segment folder) or a dataset root in its official layout with
+``--split`` (default ``val``; ``test`` for a benchmark submission). The model is loaded once.
+
+Outputs (in ``--out``, default ``<run folder>/predictions``; never the current folder):
 
 - SemanticKITTI-style datasets (semantickitti, semanticposs, rellis3d, semanticstf, synlidar,
-  daps3d): ``<stem>.label`` with the **raw** label ids of the dataset (uint32, instance bits 0;
-  SemanticSTF: int32), as ``semantic-kitti-api`` expects for submissions;
-- nuScenes: ``<stem>_lidarseg.bin`` uint8 with the lidarseg challenge ids 1..16 (0 = ignore), the
-  submission format of the nuScenes-lidarseg benchmark;
-- Waymo: ``<stem>_segment.npy`` int32 raw ``Segmentation.Type`` ids (1..22) per point (the official
+  daps3d): ``.label`` files with the **raw** label ids of the dataset (uint32; SemanticSTF: int32),
+  as ``semantic-kitti-api`` expects for submissions; folders and roots give the submission layout
+  ``sequences/XX/predictions/NNNNNN.label`` (panoptic ``instance << 16 | raw id`` when the model
+  predicts instances);
+- nuScenes: ``_lidarseg.bin`` uint8 challenge ids 1..16 (0 = ignore); a dataset root gives the
+  lidarseg submission ``lidarseg/<split>/<lidar_token>_lidarseg.bin`` + ``<split>/submission.json``;
+- Waymo: ``_segment.npy`` int32 raw ``Segmentation.Type`` ids (1..22) per point (the official
   submission is a protobuf; this is the per-point content it needs);
-- ``<stem>_bev.png``: a bird's-eye view coloured by predicted class.
+- one scan: ``<stem>_bev.png`` (classes with a legend; ``_bev_error.png`` with ``--labels``), camera
+  overlays where the scan has images, ``--html`` a 3-D viewer page; folders: pictures with ``--png``,
+  under ``OUT/pictures``.
+
+Reruns skip scans already written (files are written atomically); ``--overwrite`` redoes them.
+Every point of a scan is labelled, also those outside the training clip box (``data.point_range``):
+the count is reported, as the model never saw points that far out.
 
 Examples::
 
-    m3net-predict runs/x/checkpoints/best.pt 000000.bin --dataset semantickitti
-    m3net-predict runs/x scan.pcd.bin --dataset nuscenes --tta --out preds/
+    m3net-predict runs/x/checkpoints/best.pt 000000.bin --dataset semantickitti --out preds/
+    m3net-predict runs/x /data/kitti/sequences/08 --dataset semantickitti --out submission/
+    m3net-predict runs/x /data/kitti --dataset semantickitti --split test --out submission/
+    m3net-predict runs/x /data/nuscenes --dataset nuscenes --split test --tta --out nus-submission/
 """
 from __future__ import annotations
 
@@ -26,34 +41,14 @@ from typing import Sequence
 import numpy as np
 
 
-def _stem(path: Path) -> str:
-    name = path.name if path.is_file() else path.name or "scan"
-    for suffix in (".pcd.bin", ".bin", ".npy"):
-        if name.endswith(suffix):
-            return name[: -len(suffix)]
-    return name
-
-
 def write_official_labels(dataset: str, train_ids: np.ndarray, out_dir: Path, stem: str) -> Path:
-    """Predicted train ids -> the dataset's raw / submission ids, written in its file format."""
-    from m3net.data.datasets import dataset_info
-    from m3net.data.labels import load_labelmaps
+    """Predicted train ids -> the dataset's raw / submission ids, written flat in ``out_dir``."""
+    from m3net.engine.batch_predict import PredictionJob, SubmissionLayout
 
-    info = dataset_info(dataset)
-    if info.file_format == "nuscenes":
-        path = out_dir / f"{stem}_lidarseg.bin"
-        (train_ids + 1).astype(np.uint8).tofile(path)  # challenge ids 1..16 (learning_map_official)
-        return path
-    label_map = load_labelmaps([dataset])[dataset]
-    train_to_raw = np.array([label_map.raw_id_of(name) for name in label_map.class_names], dtype=np.int64)
-    raw = train_to_raw[train_ids]
-    if info.file_format == "waymo":
-        path = out_dir / f"{stem}_segment.npy"
-        np.save(path, raw.astype(np.int32))
-        return path
-    path = out_dir / f"{stem}.label"
-    raw.astype(info.label_dtype).tofile(path)
-    return path
+    layout = SubmissionLayout(dataset, out_dir)
+    fmt = layout.info.file_format
+    target = {"nuscenes": f"{stem}_lidarseg.bin", "waymo": f"{stem}_segment.npy"}.get(fmt, f"{stem}.label")
+    return layout.write(PredictionJob(stem, 0, Path(out_dir) / target), train_ids, None)[0]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -64,45 +59,105 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=__doc__.split("Examples::", 1)[1],
     )
     parser.add_argument("checkpoint", metavar="CKPT", help="a checkpoint file or a run folder")
-    parser.add_argument("scan", metavar="SCAN_FILE", help="point-cloud file in the dataset's format")
+    parser.add_argument("scan", metavar="INPUT", help="a scan file, a folder of scans or a dataset root (with --split)")
     parser.add_argument("--dataset", required=True, help="which dataset's label space / format (e.g. semantickitti)")
-    parser.add_argument("--out", default="predictions", help="output folder (default: ./predictions)")
+    parser.add_argument("--out", default=None, help="output folder (default: <run folder>/predictions)")
+    parser.add_argument("--split", default=None, help="split of a dataset root (default: val; test for a submission)")
+    parser.add_argument("--overwrite", action="store_true", help="redo scans whose files exist (default: skip them)")
+    parser.add_argument("--batch-size", type=int, default=1, help="scans per forward pass (default 1)")
+    parser.add_argument("--workers", type=int, default=0, help="background processes reading scans (default 0)")
+    parser.add_argument("--labels", default=None, help="one scan: ground truth in the dataset's format -> error map")
+    parser.add_argument("--html", action="store_true", help="one scan: also write a 3-D viewer page <stem>_view.html")
+    parser.add_argument("--png", action="store_true", help="folders / splits: pictures of every scan in OUT/pictures")
     parser.add_argument("--tta", action="store_true", help="average eval.tta.scales x eval.tta.flips views")
     parser.add_argument("--device", default=None, help="cpu | cuda | auto (default: the run's experiment.device)")
     parser.add_argument("--bev-extent", type=float, default=50.0, help="half-size of the BEV render in metres")
     parser.add_argument("--bev-resolution", type=float, default=0.1, help="metres per BEV pixel")
-    parser.add_argument("--no-png", action="store_true", help="skip the BEV render")
+    parser.add_argument("--no-png", action="store_true", help="one scan: skip the pictures")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar / lines")
     return parser
+
+
+def _run_folder(checkpoint_path: Path) -> Path:
+    path = Path(checkpoint_path).resolve()
+    return path.parent.parent if path.parent.name == "checkpoints" else path.parent
+
+
+def _trained_on_synthetic(run) -> bool:
+    """The checkpoint's provenance; older checkpoints: datasets without a root were synthetic."""
+    provenance = getattr(run, "provenance", None) or {}
+    if "synthetic" in provenance:
+        return bool(provenance["synthetic"])
+    roots = run.cfg.data.roots
+    return any(roots.get(name) is None for name in run.setup.names)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_intermixed_args(argv)
-    from m3net.cli._errors import cli_errors
+    from m3net.cli._errors import cli_errors, cli_warning
 
+    warn = cli_warning("m3net-predict")
     with cli_errors("m3net-predict"):
-        from m3net.data.datasets import read_scan_file
+        from m3net.engine.batch_predict import plan_inputs, predict_jobs, summary
         from m3net.engine.loaded_run import load_run
-        from m3net.viz import class_palette, render_bev, write_png
+        from m3net.viz import class_palette
+        from m3net.viz.pictures import write_scan_pictures
 
         run = load_run(args.checkpoint, ["eval.tta.enabled=true"] if args.tta else [], device=args.device, need_data=False)
         if args.dataset not in run.setup.names:
             print(f"m3net-predict: error: the model was trained on {run.setup.names}, not {args.dataset!r}", file=sys.stderr)
             return 2
-        scan = read_scan_file(args.dataset, args.scan)
-        local = run.predictor.predict_scan(scan)
-        out_dir = Path(args.out)
-        out_dir.mkdir(parents=True, exist_ok=True)
-        stem = _stem(Path(args.scan))
-        label_path = write_official_labels(args.dataset, local, out_dir, stem)
-        print(f"{scan.num_points} points -> {label_path}")
+        out_dir = Path(args.out) if args.out else _run_folder(run.checkpoint_path) / "predictions"
+        plan = plan_inputs(args.dataset, args.scan, out_dir, split=args.split)
+        single = len(plan.jobs) == 1 and Path(args.scan).is_file()
+        if (args.labels or args.html) and not single:
+            print("m3net-predict: error: --labels / --html take one scan file", file=sys.stderr)
+            return 2
+        print(f"{plan.description} -> {out_dir}")
         names = run.setup.class_names[args.dataset]
-        counts = np.bincount(local, minlength=len(names))
-        top = ", ".join(f"{names[i]} {100 * counts[i] / max(len(local), 1):.1f}%" for i in np.argsort(-counts)[:5] if counts[i])
-        print(f"most frequent predicted classes: {top}")
-        if not args.no_png:
-            image = render_bev(scan.points, local, class_palette(names), args.bev_extent, args.bev_resolution)
-            png = write_png(out_dir / f"{stem}_bev.png", image)
-            print(f"bird's-eye view -> {png}")
+        colors = class_palette(names, args.dataset)
+
+        def pictures(job, scan, semantic, instance):
+            if single and args.no_png or not single and not args.png:
+                return
+            gt = scan.semantic
+            if single and args.labels:
+                from m3net.cli.view import read_label_file
+
+                gt = read_label_file(args.dataset, args.labels, scan.num_points, submission=False)
+            folder = out_dir if single else out_dir / "pictures"
+            stem = job.semantic.name.split(".")[0].removesuffix("_lidarseg").removesuffix("_segment")
+            for kind, path in write_scan_pictures(folder, stem, scan.points, semantic, names, colors, gt=gt,
+                                                  instances=instance, cameras=scan.cameras, extent=args.bev_extent,
+                                                  resolution=args.bev_resolution, title=job.name).items():
+                if single:
+                    print(f"{'bird' + chr(39) + 's-eye view' if kind == 'bev' else kind} -> {path}")
+
+        result = predict_jobs(run.predictor, plan, run.checkpoint_path, overwrite=args.overwrite or single,
+                              batch_size=args.batch_size, num_workers=args.workers, show_progress=not args.no_progress,
+                              on_scan=pictures, keep_last=single)
+        if single and result.last is not None:
+            scan, local, _ = result.last
+            print(f"{scan.num_points} points -> {plan.jobs[0].semantic}")
+            counts = np.bincount(local, minlength=len(names))
+            top = ", ".join(f"{names[i]} {100 * counts[i] / max(len(local), 1):.1f}%" for i in np.argsort(-counts)[:5] if counts[i])
+            print(f"most frequent predicted classes: {top}")
+            if args.html:
+                from m3net.viz import write_scan_html
+
+                stem = plan.jobs[0].semantic.name.split(".")[0].removesuffix("_lidarseg").removesuffix("_segment")
+                html = write_scan_html(scan.points, local, names, colors, path=out_dir / f"{stem}_view.html",
+                                       title=Path(args.scan).name)
+                print(f"3-D viewer -> {html}")
+        else:
+            print(summary(result, plan))
+        if result.outside:
+            box = run.setup.point_ranges.get(args.dataset)
+            print(f"note: {result.outside} of {result.points} points ({100 * result.outside / max(result.points, 1):.1f}%) "
+                  f"lie outside the training clip box {box}; they are labelled too, by a model that never saw points there")
+        if result.written and _trained_on_synthetic(run) and result.synthetic_scans < result.written:
+            warn(f"this model was trained on the SYNTHETIC benchmark and is labelling "
+                 f"{result.written - result.synthetic_scans} real scan(s): expect poor labels (train on real data first)")
     return 0
 
 

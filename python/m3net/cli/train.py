@@ -36,15 +36,19 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_intermixed_args(argv)
     from m3net.cli._errors import cli_errors, cli_warning
-    from m3net.config import config_from_dict, list_presets, load_config
+    from m3net.config import config_from_dict, load_config, preset_descriptions
 
     if args.list_presets:
-        print("\n".join(list_presets()))
+        described = preset_descriptions()
+        width = max(map(len, described))
+        for name, text in described.items():
+            print(f"{name:<{width}}  {text or '(no description)'}")
+        print(f"(m3net-train --config NAME; without --config: {DEFAULT_PRESET}. base.yaml lists every key with its default.)")
         return 0
     with cli_errors("m3net-train"):
         import yaml
 
-        from m3net.engine import Trainer, open_checkpoint
+        from m3net.engine import Trainer, TrainingInterrupted, open_checkpoint
         from m3net.engine.distributed import cleanup_distributed
 
         resume = None
@@ -64,6 +68,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             if trainer.is_main:
                 print(f"run folder: {trainer.run_dir}")
             finished = True
+        except TrainingInterrupted as stop:
+            print(f"\nm3net-train: interrupted; checkpoint written at step {stop.step}: {stop.checkpoint}\n"
+                  f"resume with: m3net-train --resume {stop.run_dir}", file=sys.stderr)
+            return 130
+        except KeyboardInterrupt:
+            print("\nm3net-train: interrupted before the first training step; nothing to resume", file=sys.stderr)
+            return 130
         finally:
             cleanup_distributed(finished)
     return 0

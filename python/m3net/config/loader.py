@@ -33,6 +33,7 @@ __all__ = [
     "config_from_dict",
     "list_presets",
     "load_config",
+    "preset_descriptions",
     "preset_path",
     "save_config",
     "schema",
@@ -122,6 +123,19 @@ def _presets_dir() -> Path:
 def list_presets() -> list[str]:
     """Names of the packaged presets (``m3net/configs/*.yaml`` without the suffix)."""
     return sorted(p.stem for p in _presets_dir().glob("*.yaml"))
+
+
+def preset_descriptions() -> dict[str, str]:
+    """``{preset: its own one-line description:}`` of the presets meant to be trained (``base``, the
+    reference of every key, is left out); "" where a preset has none."""
+    out = {}
+    for name in list_presets():
+        if name == "base":
+            continue
+        data = _parse_yaml(preset_path(name).read_text(encoding="utf-8")) or {}
+        text = data.get("description") if isinstance(data, Mapping) else None
+        out[name] = " ".join(str(text).split()) if text else ""
+    return out
 
 
 def preset_path(name: str) -> Path:

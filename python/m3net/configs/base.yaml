@@ -4,6 +4,9 @@
 # Every value (files and overrides) is checked against m3net/config/schema.py: a key's type is its
 # default's type here; keys defaulting to null and narrower ranges (epochs >= 1 ...) have rules there.
 
+# One line saying what a preset is for (m3net-train --list-presets prints each preset's own).
+description: ""
+
 experiment:
   name: null               # run folder name prefix; null = the preset name
   seed: 0

@@ -10,6 +10,7 @@
 # On a machine shared with other CPU jobs, experiment.num_threads=1 avoids OpenMP oversubscription
 # (two-thread runs competing for two cores can slow down by 10x).
 _base_: m3net-data
+description: "the default: M3Net data-space alignment on the SYNTHETIC benchmark, sized for a CPU (~11 min on 2 cores)"
 experiment:
   name: quickstart
 data:

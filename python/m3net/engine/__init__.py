@@ -5,7 +5,7 @@ from .evaluator import Evaluator
 from .hooks import CheckpointHook, EvalHook, Hook, LoggerHook, ProgressHook, TensorBoardHook
 from .inference import PointPredictions, Predictor, predict_points, tta_views
 from .loaded_run import LoadedRun, load_run
-from .trainer import Trainer, seed_everything, unwrap
+from .trainer import Trainer, TrainingInterrupted, seed_everything, unwrap
 
 __all__ = [
     "CheckpointError",
@@ -23,6 +23,7 @@ __all__ = [
     "ProgressHook",
     "TensorBoardHook",
     "Trainer",
+    "TrainingInterrupted",
     "build_data_setup",
     "find_checkpoint",
     "load_checkpoint",

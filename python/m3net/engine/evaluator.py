@@ -42,6 +42,7 @@ class Evaluator:
         self.num_workers = int(num_workers)
         self.absent_policy = absent_policy
         self.rank, self.world_size = rank, world_size
+        self.last_matrices: dict[str, ConfusionMatrix] = {}  # the confusion matrices of the last evaluate()
 
     @classmethod
     def from_config(cls, cfg: Mapping[str, Any], predictor: Predictor, dataset: JointDataset,
@@ -86,7 +87,8 @@ class Evaluator:
         """Per-dataset scores and the wall time (seconds)."""
         start = time.perf_counter()
         scores = {}
-        for name, matrix in self.confusion_matrices(progress).items():
+        self.last_matrices = self.confusion_matrices(progress)
+        for name, matrix in self.last_matrices.items():
             policy = official_absent_policy(name) if self.absent_policy == "official" else self.absent_policy
             scores[name] = matrix.scores(self.class_names[name], policy)
         return scores, time.perf_counter() - start

@@ -8,11 +8,13 @@ from __future__ import annotations
 import json
 import math
 import sys
+import time
 import warnings
 from pathlib import Path
 from typing import Any, Protocol
 
 from m3net._io import atomic_write_text
+from m3net._progress import format_seconds, progress_mode
 from m3net.metrics import format_scores_table, mean_miou
 
 __all__ = ["CheckpointHook", "EvalHook", "Hook", "LoggerHook", "ProgressHook", "TensorBoardHook", "TrainerLike"]
@@ -59,15 +61,45 @@ class Hook:
     def after_train(self, trainer: TrainerLike) -> None: ...
 
 
+class _EtaClock:
+    """Wall-clock seconds per step since this session's first step -> time left for the whole run."""
+
+    def __init__(self) -> None:
+        self.start: float | None = None
+        self.start_step = 0
+
+    def begin(self, trainer: TrainerLike) -> None:
+        self.start, self.start_step = time.perf_counter(), trainer.global_step
+
+    def remaining(self, trainer: TrainerLike) -> float | None:
+        done = trainer.global_step - self.start_step
+        if self.start is None or done <= 0:
+            return None
+        left = trainer.epochs * trainer.iters_per_epoch - trainer.global_step
+        return (time.perf_counter() - self.start) / done * max(left, 0)
+
+
+def bar_shown(trainer: TrainerLike) -> bool:
+    """Whether the per-epoch progress bar is drawn (``experiment.progress_bar`` and stderr is a terminal)."""
+    return progress_mode(sys.stderr, bool(trainer.cfg.experiment.progress_bar)) == "bar"
+
+
 class ProgressHook(Hook):
-    """A tqdm bar per epoch: ETA, live loss, learning rate, scans/s."""
+    """A tqdm bar per epoch on a terminal: epoch ETA, overall ETA (``total``), loss, learning rate, scans/s.
+
+    Not drawn when stderr is not a terminal (redirected logs); :class:`LoggerHook` prints plain lines then.
+    """
 
     def __init__(self, enabled: bool = True):
         self.enabled = enabled
         self.bar = None
+        self.clock = _EtaClock()
+
+    def before_train(self, trainer: TrainerLike) -> None:
+        self.clock.begin(trainer)
 
     def before_epoch(self, trainer: TrainerLike) -> None:
-        if not (self.enabled and trainer.is_main):
+        if not (self.enabled and trainer.is_main and progress_mode(sys.stderr) == "bar"):
             return
         from tqdm.auto import tqdm
 
@@ -82,7 +114,9 @@ class ProgressHook(Hook):
     def after_iter(self, trainer: TrainerLike, outputs: dict[str, float]) -> None:
         if self.bar is not None:
             self.bar.update(1)
-            self.bar.set_postfix(loss=f"{outputs['loss']:.3f}", lr=f"{outputs['lr']:.2e}", scans_s=f"{outputs['scans_per_s']:.1f}")
+            left = self.clock.remaining(trainer)
+            self.bar.set_postfix(loss=f"{outputs['loss']:.3f}", lr=f"{outputs['lr']:.2e}", scans_s=f"{outputs['scans_per_s']:.1f}",
+                                 total_eta=format_seconds(left) if left is not None else "?")
 
     def after_epoch(self, trainer: TrainerLike) -> None:
         if self.bar is not None:
@@ -93,11 +127,19 @@ class ProgressHook(Hook):
 
 
 class LoggerHook(Hook):
-    """``train.log`` lines every ``interval`` iterations and ``metrics.jsonl`` records (rank 0)."""
+    """``train.log`` lines every ``interval`` iterations and ``metrics.jsonl`` records (rank 0).
+
+    The lines are also printed when no progress bar is drawn (``experiment.progress_bar: false`` or
+    output redirected), each with the run's overall ETA.
+    """
 
     def __init__(self, interval: int = 10):
         self.interval = max(int(interval), 1)
         self.window: list[dict[str, float]] = []
+        self.clock = _EtaClock()
+
+    def before_train(self, trainer: TrainerLike) -> None:
+        self.clock.begin(trainer)
 
     def after_iter(self, trainer: TrainerLike, outputs: dict[str, float]) -> None:
         self.window.append(outputs)
@@ -108,11 +150,14 @@ class LoggerHook(Hook):
             record = {"step": trainer.global_step, "epoch": trainer.epoch, **mean}
             trainer.write_metrics_record({"type": "train", **record})
             terms = " ".join(f"{k}={v:.4f}" for k, v in mean.items() if k.startswith("loss"))
+            left = self.clock.remaining(trainer)
             trainer.log(
-                f"epoch {trainer.epoch + 1} iter {trainer.iter_in_epoch}/{trainer.iters_per_epoch} step {trainer.global_step} "
+                f"epoch {trainer.epoch + 1} iter {trainer.iter_in_epoch}/{trainer.iters_per_epoch} step {trainer.global_step}"
+                f"/{trainer.epochs * trainer.iters_per_epoch} "
                 f"{terms} lr={mean['lr']:.3e} scans/s={len(self.window) * trainer.batch_size * trainer.dist.world_size / max(sum(o['data_s'] + o['step_s'] for o in self.window), 1e-9):.2f} "
-                f"(data {mean['data_s']:.2f} s + step {mean['step_s']:.2f} s per iteration)",
-                echo=not trainer.cfg.experiment.progress_bar,
+                f"(data {mean['data_s']:.2f} s + step {mean['step_s']:.2f} s per iteration)"
+                + (f", ETA {format_seconds(left)}" if left is not None else ""),
+                echo=not bar_shown(trainer),
             )
         self.window.clear()
 

@@ -1,7 +1,7 @@
 """Rebuild a trained model and its data pipeline from a checkpoint (for m3net-eval / m3net-predict)."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -29,6 +29,7 @@ class LoadedRun:
     progress: dict[str, Any]  # the checkpoint's trainer progress (epoch, global_step, best_miou ...)
     device: torch.device
     predictor: Predictor
+    provenance: dict[str, Any] = field(default_factory=dict)  # what it was trained on (Trainer.provenance)
 
     def evaluator(self, split: str | None = None) -> Evaluator:
         """An evaluator over ``split`` (default ``data.val_split``) of every dataset of the run."""
@@ -59,4 +60,5 @@ def load_run(run_or_ckpt: str | Path, overrides: Sequence[str] = (), device: str
     model.load_state_dict(state["model"])
     model.to(dev).eval()
     predictor = Predictor(model, setup, dev, cfg.eval.tta, amp=bool(cfg.train.amp))
-    return LoadedRun(model, cfg, setup, checkpoint.path, dict(state.get("trainer", {})), dev, predictor)
+    return LoadedRun(model, cfg, setup, checkpoint.path, dict(state.get("trainer", {})), dev, predictor,
+                     dict(state.get("provenance") or {}))

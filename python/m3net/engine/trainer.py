@@ -14,10 +14,13 @@ from __future__ import annotations
 import json
 import math
 import random
+import signal
+import threading
 import time
+from contextlib import contextmanager
 from datetime import datetime
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any, Iterable, Iterator, Sequence
 
 import numpy as np
 import torch
@@ -25,6 +28,7 @@ from torch import nn
 from torch.utils.data import DataLoader
 
 import m3net
+from m3net._progress import progress
 from m3net.config import Config, save_config, validate_config
 from m3net.data.collate import PointBatch, collate_samples
 from m3net.data.sampler import MultiDatasetBatchSampler
@@ -40,7 +44,7 @@ from .inference import Predictor, autocast_factory
 from .optim import build_optimizer, build_scheduler
 from .run_dir import RunDirError, RunDirLock, create_run_dir
 
-__all__ = ["Trainer", "seed_everything", "unwrap"]
+__all__ = ["Trainer", "TrainingInterrupted", "seed_everything", "unwrap"]
 
 
 def seed_everything(seed: int) -> None:
@@ -277,8 +281,22 @@ class Trainer:
             "rng": capture_rng_state(),
             "config": self.cfg.to_dict(),
             "meta": self.setup.to_meta(),
+            "provenance": self.provenance(),
             "versions": {"m3net": str(m3net.__version__), "torch": str(torch.__version__)},
         }
+
+    def provenance(self) -> dict[str, Any]:
+        """What the model was trained on: per dataset its root and whether the scans are synthetic.
+
+        Stored in every checkpoint; ``m3net-predict`` warns when a model trained on synthetic data
+        labels real scans.
+        """
+        datasets = {}
+        for name in self.setup.names:
+            reader = self.setup.reader(name, self.cfg.data.train_split)
+            datasets[name] = {"root": str(self.setup.roots[name]), "synthetic": bool(getattr(reader, "synthetic", False))}
+        return {"datasets": datasets, "synthetic": any(d["synthetic"] for d in datasets.values()),
+                "train_split": str(self.cfg.data.train_split)}
 
     def load_state(self, state: dict[str, Any]) -> None:
         self.model.load_state_dict(state["model"])
@@ -337,7 +355,18 @@ class Trainer:
 
     def _train(self) -> dict | None:
         self.model.train()
-        self._call_hooks("before_train")
+        stop = _StopRequest(enabled=self.dist.world_size == 1)
+        with stop.installed():
+            try:
+                self._call_hooks("before_train")
+                self._loop(stop)
+            except KeyboardInterrupt:
+                self._interrupted()
+                raise TrainingInterrupted(self.run_dir, self.checkpoint_dir / "last.pt", self.global_step) from None
+        self._call_hooks("after_train")
+        return self.last_eval
+
+    def _loop(self, stop: "_StopRequest") -> None:
         global_batch = self.batch_size * self.dist.world_size
         while self.epoch < self.epochs:
             self.sampler.set_epoch(self.epoch, self.iter_in_epoch)
@@ -345,21 +374,32 @@ class Trainer:
             tick = time.perf_counter()
             for batch in self.loader:
                 loaded = time.perf_counter()
-                outputs = self.train_step(batch)
-                now = time.perf_counter()
-                self.train_seconds += now - tick
+                with stop.deferred():  # Ctrl-C waits for the step to finish: a checkpoint then resumes exactly
+                    outputs = self.train_step(batch)
+                    now = time.perf_counter()
+                    self.train_seconds += now - tick
+                    self.iter_in_epoch += 1
+                    self.global_step += 1
                 outputs["data_s"] = loaded - tick  # time waiting for the loader
                 outputs["step_s"] = now - loaded
                 outputs["scans_per_s"] = global_batch / max(now - tick, 1e-9)
                 tick = now
-                self.iter_in_epoch += 1
-                self.global_step += 1
                 self._call_hooks("after_iter", outputs)
             self.epoch += 1
             self.iter_in_epoch = 0
             self._call_hooks("after_epoch")
-        self._call_hooks("after_train")
-        return self.last_eval
+
+    def _interrupted(self) -> None:
+        """Ctrl-C: close the progress bars and TensorBoard, write ``last.pt`` at the last finished step."""
+        for hook in self.hooks:
+            if isinstance(hook, (ProgressHook, TensorBoardHook)):
+                hook.after_train(self)
+        if self.iter_in_epoch >= self.iters_per_epoch:  # interrupted in the epoch-end hooks
+            self.epoch, self.iter_in_epoch = self.epoch + 1, 0
+        self.save("last.pt")
+        self.model.train()
+        self.log(f"interrupted at epoch {self.epoch + 1} iteration {self.iter_in_epoch} (step {self.global_step}); "
+                 f"checkpoint {self.checkpoint_dir / 'last.pt'}")
 
     # -------------------------------------------------------------------------------- evaluation
     @property
@@ -375,6 +415,52 @@ class Trainer:
 
     @staticmethod
     def _progress(iterable: Iterable, desc: str, total: int) -> Iterable:
-        from tqdm.auto import tqdm
+        return progress(iterable, total=total, desc=desc, unit="batches")
 
-        return tqdm(iterable, desc=desc, total=total, leave=False, dynamic_ncols=True)
+
+class TrainingInterrupted(KeyboardInterrupt):
+    """Training stopped by Ctrl-C (SIGINT) after ``last.pt`` was written; ``m3net-train`` says how to resume."""
+
+    def __init__(self, run_dir: Path, checkpoint: Path, step: int):
+        super().__init__(f"interrupted at step {step}")
+        self.run_dir, self.checkpoint, self.step = Path(run_dir), Path(checkpoint), int(step)
+
+
+class _StopRequest:
+    """SIGINT during training: a step in progress finishes first, then ``KeyboardInterrupt`` is raised.
+
+    Outside a step (waiting for data, evaluating) the interrupt is raised at once; a second Ctrl-C
+    always interrupts at once. Only installed in the main thread of a single-process run.
+    """
+
+    def __init__(self, enabled: bool = True):
+        self.enabled = enabled and threading.current_thread() is threading.main_thread()
+        self.requested = False
+        self.in_step = False
+
+    def _handler(self, signum, frame) -> None:
+        if self.requested or not self.in_step:
+            self.requested = True
+            raise KeyboardInterrupt
+        self.requested = True
+
+    @contextmanager
+    def installed(self) -> Iterator[None]:
+        if not self.enabled:
+            yield
+            return
+        previous = signal.signal(signal.SIGINT, self._handler)
+        try:
+            yield
+        finally:
+            signal.signal(signal.SIGINT, previous)
+
+    @contextmanager
+    def deferred(self) -> Iterator[None]:
+        self.in_step = True
+        try:
+            yield
+        finally:
+            self.in_step = False
+        if self.requested:
+            raise KeyboardInterrupt

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import json
 import struct
-import zlib
 from pathlib import Path
 
 import numpy as np
@@ -228,10 +227,9 @@ def test_eval_and_predict_cli(tiny_run, tmp_path, capsys):
     png = (out_dir / f"{scan_file.stem}_bev.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
     width, height = struct.unpack(">II", png[16:24])
-    assert (width, height) == (80, 80)
-    idat_len = struct.unpack(">I", png[33:37])[0]
-    raw = zlib.decompress(png[41 : 41 + idat_len])
-    assert len(raw) == height * (1 + 3 * width)
+    assert width > 80 and height >= 80  # the 80 x 80 raster (20 m / 0.5 m each way) and its class legend
+    # (the error map is drawn only with labels: --labels, or a dataset root's own)
+    assert not (out_dir / f"{scan_file.stem}_bev_error.png").exists()
 
     nus = run.setup.reader("nuscenes", "val")
     assert predict_main([str(tiny_run), nus[0].source, "--dataset", "nuscenes", "--out", str(out_dir), "--no-png"]) == 0

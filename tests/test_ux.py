@@ -68,7 +68,7 @@ def test_batch_prediction_semantickitti_sequence_layout_and_resume(run, tiny_run
     from m3net.engine.batch_predict import plan_inputs, predict_jobs
 
     kitti_root = _synthetic_root(run, "semantickitti")
-    reader = run.setup.reader("semantickitti", "val")
+    reader = run.setup.reader("semantickitti", "train")  # 3 scans
     sequence = reader.frames[0][1]
     velodyne = kitti_root / "sequences" / sequence / "velodyne"
     out = tmp_path / "sub"
@@ -103,16 +103,16 @@ def test_batch_prediction_nuscenes_root_is_a_lidarseg_submission(run, tiny_run, 
     from m3net.engine.batch_predict import NUSCENES_SUBMISSION_META, plan_inputs, predict_jobs
 
     root = _synthetic_root(run, "nuscenes")
-    reader = run.setup.reader("nuscenes", "val")
+    reader = run.setup.reader("nuscenes", "train")  # 3 scans: a batch of 2 and one of 1
     out = tmp_path / "nus"
-    plan = plan_inputs("nuscenes", root, out, split="val")
+    plan = plan_inputs("nuscenes", root, out, split="train")
     result = predict_jobs(run.predictor, plan, tiny_run / "checkpoints" / "last.pt", batch_size=2, show_progress=False)
     tokens = [frame["channels"]["LIDAR_TOP"]["token"] for frame in reader.frames]
-    assert sorted(p.name for p in (out / "lidarseg" / "val").iterdir()) == sorted(f"{t}_lidarseg.bin" for t in tokens)
-    assert json.loads((out / "val" / "submission.json").read_text()) == {"meta": NUSCENES_SUBMISSION_META}
+    assert sorted(p.name for p in (out / "lidarseg" / "train").iterdir()) == sorted(f"{t}_lidarseg.bin" for t in tokens)
+    assert json.loads((out / "train" / "submission.json").read_text()) == {"meta": NUSCENES_SUBMISSION_META}
     assert result.written == len(tokens)
     for index, token in enumerate(tokens):
-        ids = np.fromfile(out / "lidarseg" / "val" / f"{token}_lidarseg.bin", dtype=np.uint8)
+        ids = np.fromfile(out / "lidarseg" / "train" / f"{token}_lidarseg.bin", dtype=np.uint8)
         scan = reader[index]
         assert ids.shape[0] == scan.num_points and ids.min() >= 1 and ids.max() <= 16
         assert np.array_equal(ids.astype(np.int64) - 1, run.predictor.predict_scan(scan))  # batch of 2 == one by one
@@ -210,27 +210,38 @@ def test_predict_cli_folder_default_out_pictures_and_provenance(run, tiny_run, t
     monkeypatch.setenv("M3NET_PROGRESS", "plain")
     provenance = open_checkpoint(tiny_run).state["provenance"]
     assert provenance["synthetic"] is True and set(provenance["datasets"]) == {"semantickitti", "nuscenes", "waymo"}
-    velodyne = Path(run.setup.reader("semantickitti", "val")[0].source).parent
+    velodyne = Path(run.setup.reader("semantickitti", "train")[0].source).parent
     assert main([str(tiny_run), str(velodyne), "--dataset", "semantickitti", "--png"]) == 0
     captured = capsys.readouterr()
     assert list(tmp_path.iterdir()) == []  # nothing in the current folder
     out = tiny_run / "predictions"
-    sequence = velodyne.parent.name
-    labels = sorted((out / "sequences" / sequence / "predictions").glob("*.label"))
-    assert len(labels) == len(list(velodyne.glob("*.bin")))
-    assert sorted(p.name for p in (out / "pictures").glob("*_bev.png")) == sorted(f"{p.stem}_bev.png" for p in labels)
-    assert (out / "pictures" / f"{labels[0].stem}_bev_error.png").is_file()  # the reader's labels -> error map
-    assert "predict semantickitti:" in captured.err and "\r" not in captured.err  # plain progress lines
-    assert "SYNTHETIC" not in captured.err  # synthetic model on synthetic scans: no warning
-    assert f"{len(labels)} predicted, 0 already written" in captured.out
-    shutil.rmtree(out)
+    try:
+        sequence = velodyne.parent.name
+        labels = sorted((out / "sequences" / sequence / "predictions").glob("*.label"))
+        assert len(labels) == len(list(velodyne.glob("*.bin"))) == 3
+        assert sorted(p.name for p in (out / "pictures").glob("*_bev.png")) == sorted(f"{p.stem}_bev.png" for p in labels)
+        assert "predict semantickitti:" in captured.err and "\r" not in captured.err  # plain progress lines
+        assert "SYNTHETIC" not in captured.err  # synthetic model on synthetic scans: no warning
+        assert f"3 predicted, 0 already written" in captured.out
+    finally:
+        shutil.rmtree(out)
+    # a dataset root + split: the reader's labels give error maps too
+    root = _synthetic_root(run, "semantickitti")
+    assert main([str(tiny_run), str(root), "--dataset", "semantickitti", "--split", "val", "--png",
+                 "--out", str(tmp_path / "val")]) == 0
+    assert "split val of the semantickitti root" in capsys.readouterr().out
+    pictures = sorted(p.name for p in (tmp_path / "val" / "pictures").iterdir())
+    labels = sorted((tmp_path / "val" / "sequences" / "08" / "predictions").glob("*.label"))
+    assert len(labels) == 1 and f"{labels[0].stem}_bev_error.png" in pictures
 
 
 def test_predict_cli_real_scan_warns_covers_far_points_and_draws_legend(tiny_run, tmp_path, capsys):
     from PIL import Image
 
     from m3net.cli.predict import main
+    from m3net.engine import load_run
 
+    box = np.asarray(load_run(tiny_run).setup.point_ranges["semantickitti"])
     scan_file = realdata_path("spvnas/assets/000000.bin")  # a real SemanticKITTI scan, ~80 m range
     labels_file = realdata_path("spvnas/assets/000000.label")
     points = np.fromfile(scan_file, dtype=np.float32).reshape(-1, 4)
@@ -241,9 +252,9 @@ def test_predict_cli_real_scan_warns_covers_far_points_and_draws_legend(tiny_run
     assert "trained on the SYNTHETIC benchmark" in captured.err and "1 real scan" in captured.err
     labels = np.fromfile(out / "000000.label", dtype=np.uint32)
     assert labels.shape[0] == points.shape[0]  # every point labelled, also the far ones
-    far = np.abs(points[:, :2]).max(axis=1) > 15  # outside the tiny run's +-15 m training box
-    assert far.mean() > 0.2
-    assert f"note: {int(far.sum())} of {len(points)} points" in captured.out  # z stays within the box here
+    outside = ~((points[:, :3] >= box[:3]) & (points[:, :3] <= box[3:])).all(axis=1)  # the tiny run's +-15 m box
+    assert outside.mean() > 0.2
+    assert f"note: {int(outside.sum())} of {len(points)} points" in captured.out
     with Image.open(out / "000000_bev.png") as image:
         assert image.width > 80 and image.height >= 80  # the 80 x 80 raster plus a legend
     assert (out / "000000_bev_error.png").is_file() and (out / "000000_view.html").stat().st_size > 1000
@@ -262,7 +273,7 @@ def test_training_log_lines_with_eta_when_not_a_terminal(tiny_overrides, tmp_pat
     captured = capsys.readouterr()
     assert "\r" not in captured.err and "\r" not in captured.out
     steps = [line for line in captured.out.splitlines() if line.startswith("epoch 1 iter")]
-    assert [line.split()[5] for line in steps] == ["1/3", "2/3", "3/3"]
+    assert [line.split()[3] for line in steps] == ["1/3", "2/3", "3/3"]
     assert all(", ETA " in line for line in steps)
     assert "eval semantickitti:" in captured.err  # validation progress, plain
 

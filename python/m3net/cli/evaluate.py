@@ -23,11 +23,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="m3net-eval",
         description="Evaluate a trained m3net model on the validation split of each of its datasets.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog=__doc__.split("Writes, besides the table, one confusion-matrix PNG per dataset and its JSON (counts) into
-``<run>/eval/<checkpoint>[-tta]/`` (``--out DIR`` elsewhere, ``--no-confusion`` not at all) and shows
-progress per dataset (a bar on a terminal, plain lines in a redirected log).
-
-Examples::", 1)[1],
+        epilog=__doc__.split("Examples::", 1)[1],
     )
     parser.add_argument("run", metavar="RUN_OR_CKPT", help="a run folder (uses best.pt, else last.pt) or a checkpoint file")
     parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="overrides of the stored config (data roots, eval.*)")

@@ -360,10 +360,10 @@ class Trainer:
             try:
                 self._call_hooks("before_train")
                 self._loop(stop)
+                self._call_hooks("after_train")
             except KeyboardInterrupt:
                 self._interrupted()
                 raise TrainingInterrupted(self.run_dir, self.checkpoint_dir / "last.pt", self.global_step) from None
-        self._call_hooks("after_train")
         return self.last_eval
 
     def _loop(self, stop: "_StopRequest") -> None:

@@ -320,3 +320,23 @@ def test_ctrl_c_stops_cleanly_writes_a_checkpoint_and_says_how_to_resume(tiny_ov
     assert step >= 2 and state["trainer"]["iter_in_epoch"] == step and state["trainer"]["epoch"] == 0
     assert f"checkpoint written at step {step}" in err
     assert not (run_dir / "run.lock").exists()  # the folder was released
+
+
+# ------------------------------------------------------------------------------------- warnings
+def test_no_runtime_or_jit_deprecation_warnings():
+    """The ray caster's inf * 0 RuntimeWarning and torch's `torch.jit.script_method` deprecation
+    warnings are gone: synthetic frames (every layout) and the package imports run with them as errors."""
+    import warnings
+
+    from m3net.data.synthetic import LAYOUTS, synthesize_frame
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        for seed, (layout, dataset) in enumerate(zip(LAYOUTS, ("nuscenes", "semantickitti", "waymo"))):
+            frame = synthesize_frame(dataset, np.random.default_rng(seed), layout=layout, with_images=False)
+            assert len(frame.sweep.points) > 0
+    code = ("import m3net, m3net.engine, m3net.models, m3net.viz, m3net.data.synthetic, m3net.cli.train\n"
+            "from torch.utils.tensorboard import SummaryWriter\n")
+    result = subprocess.run([sys.executable, "-W", "error::DeprecationWarning", "-W", "error::RuntimeWarning",
+                             "-W", "error::FutureWarning", "-c", code], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr[-2000:]

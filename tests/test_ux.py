@@ -249,7 +249,7 @@ def test_predict_cli_real_scan_warns_covers_far_points_and_draws_legend(tiny_run
     assert main([str(tiny_run), str(scan_file), "--dataset", "semantickitti", "--out", str(out), "--labels",
                  str(labels_file), "--html", "--bev-extent", "20", "--bev-resolution", "0.5"]) == 0
     captured = capsys.readouterr()
-    assert "trained on the SYNTHETIC benchmark" in captured.err and "1 real scan" in captured.err
+    assert "trained on the SYNTHETIC benchmark and the input is real data" in captured.err
     labels = np.fromfile(out / "000000.label", dtype=np.uint32)
     assert labels.shape[0] == points.shape[0]  # every point labelled, also the far ones
     outside = ~((points[:, :3] >= box[:3]) & (points[:, :3] <= box[3:])).all(axis=1)  # the tiny run's +-15 m box

@@ -114,17 +114,23 @@ def main(argv: Sequence[str] | None = None) -> int:
             print("m3net-predict: error: --labels / --html take one scan file", file=sys.stderr)
             return 2
         print(f"{plan.description} -> {out_dir}")
+        if _trained_on_synthetic(run) and not plan.synthetic:
+            warn("this model was trained on the SYNTHETIC benchmark and the input is real data: expect poor "
+                 "labels (train on real data first: data.roots.<dataset>=/path)")
         names = run.setup.class_names[args.dataset]
+        gt_file = None
         colors = class_palette(names, args.dataset)
+
+        if single and args.labels:
+            from m3net.cli.view import read_label_file
+
+            points = plan.source[0].num_points
+            gt_file = read_label_file(args.dataset, args.labels, points, submission=False)
 
         def pictures(job, scan, semantic, instance):
             if single and args.no_png or not single and not args.png:
                 return
-            gt = scan.semantic
-            if single and args.labels:
-                from m3net.cli.view import read_label_file
-
-                gt = read_label_file(args.dataset, args.labels, scan.num_points, submission=False)
+            gt = scan.semantic if gt_file is None else gt_file
             folder = out_dir if single else out_dir / "pictures"
             stem = job.semantic.name.split(".")[0].removesuffix("_lidarseg").removesuffix("_segment")
             for kind, path in write_scan_pictures(folder, stem, scan.points, semantic, names, colors, gt=gt,
@@ -146,7 +152,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 from m3net.viz import write_scan_html
 
                 stem = plan.jobs[0].semantic.name.split(".")[0].removesuffix("_lidarseg").removesuffix("_segment")
-                html = write_scan_html(scan.points, local, names, colors, path=out_dir / f"{stem}_view.html",
+                html = write_scan_html(scan.points, local, names, colors, gt=gt_file, path=out_dir / f"{stem}_view.html",
                                        title=Path(args.scan).name)
                 print(f"3-D viewer -> {html}")
         else:
@@ -155,9 +161,6 @@ def main(argv: Sequence[str] | None = None) -> int:
             box = run.setup.point_ranges.get(args.dataset)
             print(f"note: {result.outside} of {result.points} points ({100 * result.outside / max(result.points, 1):.1f}%) "
                   f"lie outside the training clip box {box}; they are labelled too, by a model that never saw points there")
-        if result.written and _trained_on_synthetic(run) and result.synthetic_scans < result.written:
-            warn(f"this model was trained on the SYNTHETIC benchmark and is labelling "
-                 f"{result.written - result.synthetic_scans} real scan(s): expect poor labels (train on real data first)")
     return 0
 
 

@@ -214,6 +214,14 @@ class InputPlan:
     layout: SubmissionLayout
     description: str  # e.g. "split val of the semantickitti root /data/kitti (4071 scans)"
 
+    @property
+    def synthetic(self) -> bool:
+        """Whether the input was written by ``m3net-synth`` (a reader's flag, or the first file's folder)."""
+        if hasattr(self.source, "synthetic"):
+            return bool(self.source.synthetic)
+        paths = getattr(self.source, "paths", [])
+        return bool(paths) and is_synthetic_path(paths[0])
+
 
 def is_synthetic_path(path: str | Path) -> bool:
     """Whether ``path`` lies inside a benchmark written by ``m3net-synth`` (``SYNTHETIC_README.md``)."""

@@ -278,6 +278,22 @@ def test_training_log_lines_with_eta_when_not_a_terminal(tiny_overrides, tmp_pat
     assert "eval semantickitti:" in captured.err  # validation progress, plain
 
 
+def test_training_bar_on_a_terminal_shows_the_overall_eta(tiny_overrides, tmp_path, capsys, monkeypatch):
+    from m3net.config import load_config
+    from m3net.engine import Trainer
+
+    monkeypatch.setenv("M3NET_PROGRESS", "bar")  # as on a terminal
+    cfg = load_config("quickstart", tiny_overrides + ["model.backbone.name=point_mlp", "model.backbone.channels=[8, 8]",
+                                                     "experiment.progress_bar=true", "train.log_interval=1",
+                                                     "train.epochs=2", f"experiment.output_dir={tmp_path}"])
+    trainer = Trainer(cfg)
+    trainer.train()
+    captured = capsys.readouterr()
+    assert "epoch 2/2" in captured.err and "total_eta=" in captured.err
+    assert "epoch 1 iter" not in captured.out  # the bar replaces the log lines on screen ...
+    assert "epoch 2 iter 2/2 step 4/4" in (trainer.run_dir / "train.log").read_text()  # ... not in the log file
+
+
 def test_eval_cli_writes_confusion_matrices_into_the_run_folder(tiny_run, tmp_path, capsys, monkeypatch):
     from m3net.cli.evaluate import main
 

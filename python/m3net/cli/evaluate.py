@@ -57,7 +57,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         views = len(evaluator.views)
         show = (lambda it, desc, total: progress(it, total=total, desc=desc + (f" ({views} TTA views)" if views > 1 else ""),
                                                  unit="batches")) if not args.no_progress else None
-        scores, seconds = evaluator.evaluate(show)
+        try:
+            scores, seconds = evaluator.evaluate(show)
+        except KeyboardInterrupt:
+            print("\nm3net-eval: interrupted", file=sys.stderr)
+            return 130
         print(f"checkpoint {run.checkpoint_path} (step {run.progress.get('global_step', '?')}), "
               f"{views} view(s){' (TTA)' if views > 1 else ''}, {seconds:.1f} s")
         print(format_scores_table(scores, per_class=not args.no_per_class))

@@ -139,9 +139,14 @@ def main(argv: Sequence[str] | None = None) -> int:
                 if single:
                     print(f"{'bird' + chr(39) + 's-eye view' if kind == 'bev' else kind} -> {path}")
 
-        result = predict_jobs(run.predictor, plan, run.checkpoint_path, overwrite=args.overwrite or single,
-                              batch_size=args.batch_size, num_workers=args.workers, show_progress=not args.no_progress,
-                              on_scan=pictures, keep_last=single)
+        try:
+            result = predict_jobs(run.predictor, plan, run.checkpoint_path, overwrite=args.overwrite or single,
+                                  batch_size=args.batch_size, num_workers=args.workers, show_progress=not args.no_progress,
+                                  on_scan=pictures, keep_last=single)
+        except KeyboardInterrupt:
+            print("\nm3net-predict: interrupted; the scans written so far are complete: run the same command again "
+                  "to predict the rest", file=sys.stderr)
+            return 130
         if single and result.last is not None:
             scan, local, _ = result.last
             print(f"{scan.num_points} points -> {plan.jobs[0].semantic}")

@@ -114,6 +114,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             print("m3net-predict: error: --labels / --html take one scan file", file=sys.stderr)
             return 2
         print(f"{plan.description} -> {out_dir}")
+        if args.split and not plan.description.startswith("split "):
+            warn(f"--split {args.split} ignored: {args.scan} is not a dataset root")
         if _trained_on_synthetic(run) and not plan.synthetic:
             warn("this model was trained on the SYNTHETIC benchmark and the input is real data: expect poor "
                  "labels (train on real data first: data.roots.<dataset>=/path)")

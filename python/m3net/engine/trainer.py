@@ -8,6 +8,10 @@ the hooks (progress, logs, TensorBoard, evaluation, checkpoints) and releases th
 model, optimizer, scheduler, scaler, sampler position and RNG states are restored, and the
 sampler replays the same batches, so an interrupted + resumed CPU run ends with the same weights
 as an uninterrupted one.
+
+Ctrl-C (SIGINT, single-process runs) lets the current step finish, writes ``last.pt`` and raises
+:class:`TrainingInterrupted` (``m3net-train`` prints how to resume and exits with 130); a second
+Ctrl-C interrupts at once.
 """
 from __future__ import annotations
 

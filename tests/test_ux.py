@@ -356,3 +356,26 @@ def test_no_runtime_or_jit_deprecation_warnings():
     result = subprocess.run([sys.executable, "-W", "error::DeprecationWarning", "-W", "error::RuntimeWarning",
                              "-W", "error::FutureWarning", "-c", code], capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr[-2000:]
+
+
+def test_ctrl_c_waits_for_the_step_and_a_second_one_breaks_in():
+    from m3net.engine.trainer import _StopRequest
+
+    stop = _StopRequest()
+    with pytest.raises(KeyboardInterrupt):
+        with stop.deferred():
+            stop._handler(signal.SIGINT, None)  # first Ctrl-C inside a step: the step goes on ...
+            finished = True
+    assert finished and stop.requested and not stop.mid_step  # ... and the interrupt comes after it
+    stop = _StopRequest()
+    with pytest.raises(KeyboardInterrupt):
+        with stop.deferred():
+            stop._handler(signal.SIGINT, None)
+            stop._handler(signal.SIGINT, None)  # second one: at once, and the step is marked unfinished
+    assert stop.mid_step
+    stop = _StopRequest()
+    with pytest.raises(KeyboardInterrupt):
+        stop._handler(signal.SIGINT, None)  # outside a step (loading data, evaluating): at once
+    assert not stop.mid_step
+    stop.ignore = True
+    stop._handler(signal.SIGINT, None)  # while the checkpoint is written: ignored

@@ -69,8 +69,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                 print(f"run folder: {trainer.run_dir}")
             finished = True
         except TrainingInterrupted as stop:
-            print(f"\nm3net-train: interrupted; checkpoint written at step {stop.step}: {stop.checkpoint}\n"
-                  f"resume with: m3net-train --resume {stop.run_dir}", file=sys.stderr)
+            saved = (f"checkpoint written at step {stop.step}: {stop.checkpoint}" if stop.checkpoint is not None
+                     else "interrupted inside a step, no checkpoint written; the run's last saved one is kept")
+            print(f"\nm3net-train: interrupted; {saved}\nresume with: m3net-train --resume {stop.run_dir}", file=sys.stderr)
             return 130
         except KeyboardInterrupt:
             print("\nm3net-train: interrupted before the first training step; nothing to resume", file=sys.stderr)

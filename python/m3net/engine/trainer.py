@@ -366,8 +366,9 @@ class Trainer:
                 self._loop(stop)
                 self._call_hooks("after_train")
             except KeyboardInterrupt:
-                self._interrupted()
-                raise TrainingInterrupted(self.run_dir, self.checkpoint_dir / "last.pt", self.global_step) from None
+                stop.ignore = True  # no further interrupts while the checkpoint is written
+                saved = self._interrupted(save=not stop.mid_step)
+                raise TrainingInterrupted(self.run_dir, saved, self.global_step) from None
         return self.last_eval
 
     def _loop(self, stop: "_StopRequest") -> None:
@@ -393,17 +394,25 @@ class Trainer:
             self.iter_in_epoch = 0
             self._call_hooks("after_epoch")
 
-    def _interrupted(self) -> None:
-        """Ctrl-C: close the progress bars and TensorBoard, write ``last.pt`` at the last finished step."""
+    def _interrupted(self, save: bool = True) -> Path | None:
+        """Ctrl-C: close the progress bars and TensorBoard, write ``last.pt`` at the last finished step.
+
+        ``save=False`` (a second Ctrl-C broke into a step: the weights may be half-updated) writes nothing.
+        """
         for hook in self.hooks:
             if isinstance(hook, (ProgressHook, TensorBoardHook)):
                 hook.after_train(self)
+        if not save:
+            self.log(f"interrupted during step {self.global_step + 1}: no checkpoint written")
+            return None
         if self.iter_in_epoch >= self.iters_per_epoch:  # interrupted in the epoch-end hooks
             self.epoch, self.iter_in_epoch = self.epoch + 1, 0
+        path = self.checkpoint_dir / "last.pt"
         self.save("last.pt")
         self.model.train()
         self.log(f"interrupted at epoch {self.epoch + 1} iteration {self.iter_in_epoch} (step {self.global_step}); "
-                 f"checkpoint {self.checkpoint_dir / 'last.pt'}")
+                 f"checkpoint {path}")
+        return path
 
     # -------------------------------------------------------------------------------- evaluation
     @property
@@ -425,9 +434,10 @@ class Trainer:
 class TrainingInterrupted(KeyboardInterrupt):
     """Training stopped by Ctrl-C (SIGINT) after ``last.pt`` was written; ``m3net-train`` says how to resume."""
 
-    def __init__(self, run_dir: Path, checkpoint: Path, step: int):
+    def __init__(self, run_dir: Path, checkpoint: Path | None, step: int):
         super().__init__(f"interrupted at step {step}")
-        self.run_dir, self.checkpoint, self.step = Path(run_dir), Path(checkpoint), int(step)
+        self.run_dir, self.step = Path(run_dir), int(step)
+        self.checkpoint = Path(checkpoint) if checkpoint is not None else None  # None: none written (mid-step)
 
 
 class _StopRequest:
@@ -441,10 +451,15 @@ class _StopRequest:
         self.enabled = enabled and threading.current_thread() is threading.main_thread()
         self.requested = False
         self.in_step = False
+        self.mid_step = False  # the interrupt broke into a step (second Ctrl-C)
+        self.ignore = False  # set while the interrupt's checkpoint is written
 
     def _handler(self, signum, frame) -> None:
+        if self.ignore:
+            return
         if self.requested or not self.in_step:
             self.requested = True
+            self.mid_step = self.in_step
             raise KeyboardInterrupt
         self.requested = True
 

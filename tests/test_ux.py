@@ -106,7 +106,8 @@ def test_batch_prediction_nuscenes_root_is_a_lidarseg_submission(run, tiny_run, 
     reader = run.setup.reader("nuscenes", "train")  # 3 scans: a batch of 2 and one of 1
     out = tmp_path / "nus"
     plan = plan_inputs("nuscenes", root, out, split="train")
-    result = predict_jobs(run.predictor, plan, tiny_run / "checkpoints" / "last.pt", batch_size=2, show_progress=False)
+    result = predict_jobs(run.predictor, plan, tiny_run / "checkpoints" / "last.pt", batch_size=2, num_workers=1,
+                          show_progress=False)  # scans read in a background process
     tokens = [frame["channels"]["LIDAR_TOP"]["token"] for frame in reader.frames]
     assert sorted(p.name for p in (out / "lidarseg" / "train").iterdir()) == sorted(f"{t}_lidarseg.bin" for t in tokens)
     assert json.loads((out / "train" / "submission.json").read_text()) == {"meta": NUSCENES_SUBMISSION_META}

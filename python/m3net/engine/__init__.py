@@ -6,7 +6,7 @@ from . import feature_terms as _feature_terms  # noqa: F401  (registers the cma 
 from .hooks import CheckpointHook, EvalHook, Hook, LoggerHook, ProgressHook, TensorBoardHook
 from .inference import PointPredictions, Predictor, predict_points, tta_views
 from .loaded_run import LoadedRun, load_run
-from .trainer import Trainer, seed_everything, unwrap
+from .trainer import Trainer, TrainingInterrupted, seed_everything, unwrap
 
 __all__ = [
     "CheckpointError",
@@ -24,6 +24,7 @@ __all__ = [
     "ProgressHook",
     "TensorBoardHook",
     "Trainer",
+    "TrainingInterrupted",
     "build_data_setup",
     "find_checkpoint",
     "load_checkpoint",

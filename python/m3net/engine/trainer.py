@@ -8,16 +8,23 @@ the hooks (progress, logs, TensorBoard, evaluation, checkpoints) and releases th
 model, optimizer, scheduler, scaler, sampler position and RNG states are restored, and the
 sampler replays the same batches, so an interrupted + resumed CPU run ends with the same weights
 as an uninterrupted one.
+
+Ctrl-C (SIGINT, single-process runs) lets the current step finish, writes ``last.pt`` and raises
+:class:`TrainingInterrupted` (``m3net-train`` prints how to resume and exits with 130); a second
+Ctrl-C interrupts at once.
 """
 from __future__ import annotations
 
 import json
 import math
 import random
+import signal
+import threading
 import time
+from contextlib import contextmanager
 from datetime import datetime
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any, Iterable, Iterator, Sequence
 
 import numpy as np
 import torch
@@ -25,6 +32,7 @@ from torch import nn
 from torch.utils.data import DataLoader
 
 import m3net
+from m3net._progress import progress
 from m3net.config import Config, save_config, validate_config
 from m3net.data.collate import PointBatch, collate_samples
 from m3net.data.sampler import MultiDatasetBatchSampler
@@ -40,7 +48,7 @@ from .inference import Predictor, autocast_factory
 from .optim import build_optimizer, build_scheduler
 from .run_dir import RunDirError, RunDirLock, create_run_dir
 
-__all__ = ["Trainer", "seed_everything", "unwrap"]
+__all__ = ["Trainer", "TrainingInterrupted", "seed_everything", "unwrap"]
 
 
 def seed_everything(seed: int) -> None:
@@ -288,8 +296,22 @@ class Trainer:
             "rng": capture_rng_state(),
             "config": self.cfg.to_dict(),
             "meta": self.setup.to_meta(),
+            "provenance": self.provenance(),
             "versions": {"m3net": str(m3net.__version__), "torch": str(torch.__version__)},
         }
+
+    def provenance(self) -> dict[str, Any]:
+        """What the model was trained on: per dataset its root and whether the scans are synthetic.
+
+        Stored in every checkpoint; ``m3net-predict`` warns when a model trained on synthetic data
+        labels real scans.
+        """
+        datasets = {}
+        for name in self.setup.names:
+            reader = self.setup.reader(name, self.cfg.data.train_split)
+            datasets[name] = {"root": str(self.setup.roots[name]), "synthetic": bool(getattr(reader, "synthetic", False))}
+        return {"datasets": datasets, "synthetic": any(d["synthetic"] for d in datasets.values()),
+                "train_split": str(self.cfg.data.train_split)}
 
     def load_state(self, state: dict[str, Any]) -> None:
         self.model.load_state_dict(state["model"])
@@ -348,7 +370,19 @@ class Trainer:
 
     def _train(self) -> dict | None:
         self.model.train()
-        self._call_hooks("before_train")
+        stop = _StopRequest(enabled=self.dist.world_size == 1)
+        with stop.installed():
+            try:
+                self._call_hooks("before_train")
+                self._loop(stop)
+                self._call_hooks("after_train")
+            except KeyboardInterrupt:
+                stop.ignore = True  # no further interrupts while the checkpoint is written
+                saved = self._interrupted(save=not stop.mid_step)
+                raise TrainingInterrupted(self.run_dir, saved, self.global_step) from None
+        return self.last_eval
+
+    def _loop(self, stop: "_StopRequest") -> None:
         global_batch = self.batch_size * self.dist.world_size
         while self.epoch < self.epochs:
             self.sampler.set_epoch(self.epoch, self.iter_in_epoch)
@@ -356,21 +390,40 @@ class Trainer:
             tick = time.perf_counter()
             for batch in self.loader:
                 loaded = time.perf_counter()
-                outputs = self.train_step(batch)
-                now = time.perf_counter()
-                self.train_seconds += now - tick
+                with stop.deferred():  # Ctrl-C waits for the step to finish: a checkpoint then resumes exactly
+                    outputs = self.train_step(batch)
+                    now = time.perf_counter()
+                    self.train_seconds += now - tick
+                    self.iter_in_epoch += 1
+                    self.global_step += 1
                 outputs["data_s"] = loaded - tick  # time waiting for the loader
                 outputs["step_s"] = now - loaded
                 outputs["scans_per_s"] = global_batch / max(now - tick, 1e-9)
                 tick = now
-                self.iter_in_epoch += 1
-                self.global_step += 1
                 self._call_hooks("after_iter", outputs)
             self.epoch += 1
             self.iter_in_epoch = 0
             self._call_hooks("after_epoch")
-        self._call_hooks("after_train")
-        return self.last_eval
+
+    def _interrupted(self, save: bool = True) -> Path | None:
+        """Ctrl-C: close the progress bars and TensorBoard, write ``last.pt`` at the last finished step.
+
+        ``save=False`` (a second Ctrl-C broke into a step: the weights may be half-updated) writes nothing.
+        """
+        for hook in self.hooks:
+            if isinstance(hook, (ProgressHook, TensorBoardHook)):
+                hook.after_train(self)
+        if not save:
+            self.log(f"interrupted during step {self.global_step + 1}: no checkpoint written")
+            return None
+        if self.iter_in_epoch >= self.iters_per_epoch:  # interrupted in the epoch-end hooks
+            self.epoch, self.iter_in_epoch = self.epoch + 1, 0
+        path = self.checkpoint_dir / "last.pt"
+        self.save("last.pt")
+        self.model.train()
+        self.log(f"interrupted at epoch {self.epoch + 1} iteration {self.iter_in_epoch} (step {self.global_step}); "
+                 f"checkpoint {path}")
+        return path
 
     # -------------------------------------------------------------------------------- evaluation
     @property
@@ -386,6 +439,58 @@ class Trainer:
 
     @staticmethod
     def _progress(iterable: Iterable, desc: str, total: int) -> Iterable:
-        from tqdm.auto import tqdm
+        return progress(iterable, total=total, desc=desc, unit="batches")
 
-        return tqdm(iterable, desc=desc, total=total, leave=False, dynamic_ncols=True)
+
+class TrainingInterrupted(KeyboardInterrupt):
+    """Training stopped by Ctrl-C (SIGINT) after ``last.pt`` was written; ``m3net-train`` says how to resume."""
+
+    def __init__(self, run_dir: Path, checkpoint: Path | None, step: int):
+        super().__init__(f"interrupted at step {step}")
+        self.run_dir, self.step = Path(run_dir), int(step)
+        self.checkpoint = Path(checkpoint) if checkpoint is not None else None  # None: none written (mid-step)
+
+
+class _StopRequest:
+    """SIGINT during training: a step in progress finishes first, then ``KeyboardInterrupt`` is raised.
+
+    Outside a step (waiting for data, evaluating) the interrupt is raised at once; a second Ctrl-C
+    always interrupts at once. Only installed in the main thread of a single-process run.
+    """
+
+    def __init__(self, enabled: bool = True):
+        self.enabled = enabled and threading.current_thread() is threading.main_thread()
+        self.requested = False
+        self.in_step = False
+        self.mid_step = False  # the interrupt broke into a step (second Ctrl-C)
+        self.ignore = False  # set while the interrupt's checkpoint is written
+
+    def _handler(self, signum, frame) -> None:
+        if self.ignore:
+            return
+        if self.requested or not self.in_step:
+            self.requested = True
+            self.mid_step = self.in_step
+            raise KeyboardInterrupt
+        self.requested = True
+
+    @contextmanager
+    def installed(self) -> Iterator[None]:
+        if not self.enabled:
+            yield
+            return
+        previous = signal.signal(signal.SIGINT, self._handler)
+        try:
+            yield
+        finally:
+            signal.signal(signal.SIGINT, previous)
+
+    @contextmanager
+    def deferred(self) -> Iterator[None]:
+        self.in_step = True
+        try:
+            yield
+        finally:
+            self.in_step = False
+        if self.requested:
+            raise KeyboardInterrupt

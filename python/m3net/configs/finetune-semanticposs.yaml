@@ -5,6 +5,7 @@
 # Without model.init the same preset trains from scratch (the comparison). The model.backbone
 # settings must be those of the checkpoint (a mismatch is an error naming the tensor).
 # data.roots.semanticposs=null uses the SYNTHETIC semanticposs sensor (m3net-synth; not real data).
+description: "transfer fine-tuning to SemanticPOSS from a trained run (model.init=RUN) on a label budget; without init: from scratch"
 _base_: m3net-data
 experiment:
   name: finetune-semanticposs

@@ -5,6 +5,7 @@
 # projection head (L_cma, eq. cos-loss1) and the domain-aware module (L_v2p, eq. cos-loss2).
 # Training samples carry their camera images (decoded once, resized to the encoder's input) or,
 # with model.image_encoder.feature_cache, the cached features of m3net-cache-features.
+description: "M3Net data + feature-space alignment (cameras, frozen image encoder, L_cma, domain-aware L_v2p), paper sizes, GPU"
 _base_: m3net-data
 cameras:
   enabled: true

@@ -4,6 +4,7 @@
 # scores with it say nothing about CLIP/SAM features), L_cma and the domain-aware module's L_v2p.
 # Images are resized to 112x208 (7x13 stand-in cells) to keep the CPU budget.
 # Measured wall time and mIoU: benchmarks/RESULTS.md ("Feature-space alignment").
+description: "quickstart + feature-space alignment with the offline stand-in image encoder (NOT CLIP/SAM), SYNTHETIC benchmark, CPU-sized"
 _base_: quickstart
 experiment:
   name: quickstart-df

@@ -48,6 +48,7 @@ class Evaluator:
         self.num_workers = int(num_workers)
         self.absent_policy = absent_policy
         self.rank, self.world_size = rank, world_size
+        self.last_matrices: dict[str, ConfusionMatrix] = {}  # the confusion matrices of the last evaluate()
 
     @classmethod
     def from_config(cls, cfg: Mapping[str, Any], predictor: Predictor, dataset: JointDataset,
@@ -122,8 +123,8 @@ class Evaluator:
         """Per-dataset scores (with ``.panoptic`` where scored) and the wall time (seconds)."""
         start = time.perf_counter()
         scores = {}
-        matrices, panoptic = self.accumulate(progress)
-        for name, matrix in matrices.items():
+        self.last_matrices, panoptic = self.accumulate(progress)
+        for name, matrix in self.last_matrices.items():
             policy = official_absent_policy(name) if self.absent_policy == "official" else self.absent_policy
             scores[name] = matrix.scores(self.class_names[name], policy)
             if name in panoptic:

@@ -4,6 +4,7 @@
 # SemanticKITTI / 2.5 nuScenes as the release; Waymo 1.2, m3net's choice). Evaluation reports
 # mIoU and PQ / PQ† / RQ / SQ per dataset. GPU sizes (the paper's MinkUNet, 50 epochs).
 _base_: m3net-data
+description: "M3Net data-space alignment + panoptic (instance head, L1 offsets, mean-shift; PQ/RQ/SQ), paper sizes, GPU"
 experiment:
   name: m3net-panoptic
 panoptic:

@@ -4,6 +4,7 @@
 # Reports mIoU and PQ / PQ† / RQ / SQ per dataset (synthetic data: says nothing about real scans).
 # A short schedule: the scores are those of a briefly trained model (see benchmarks/RESULTS.md).
 _base_: quickstart
+description: "quickstart + panoptic on the SYNTHETIC benchmark, sized for a shared CPU (3 x 30 steps, ~14 min on 2 busy cores)"
 experiment:
   name: quickstart-panoptic
 panoptic:

@@ -45,7 +45,7 @@ def build_parser() -> argparse.ArgumentParser:
     text = sub.add_parser("text", parents=[common], help="cache class text embeddings")
     text.add_argument("--classes", default=None, help="'a, b, c' or a YAML of class -> prompts (default: the run's label space)")
     text.add_argument("--label-space", default=None, choices=["per_dataset", "unified"],
-                      help="default: model.head.text.label_space")
+                      help="default: model.head.label_space")
     return parser
 
 
@@ -113,7 +113,7 @@ def cache_text(cfg, args) -> dict:
     if args.classes:
         classes, what = parse_class_list(args.classes), "--classes"
     else:
-        mode = args.label_space or cfg["model"]["head"]["text"]["label_space"]
+        mode = args.label_space or cfg["model"]["head"]["label_space"]
         classes, what = class_prompts_of(build_label_space(list(cfg["data"]["datasets"]), mode)), mode
     emb = class_text_embeddings(text_cfg, classes, cache_dir=args.out, log=(lambda m: None) if args.quiet else print)
     return {"file": str(emb.path), "classes": len(emb.names), "dim": emb.dim, "encoder": emb.encoder, "from": what}

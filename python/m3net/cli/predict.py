@@ -15,6 +15,7 @@ Examples::
 
     m3net-predict runs/x/checkpoints/best.pt 000000.bin --dataset semantickitti
     m3net-predict runs/x scan.pcd.bin --dataset nuscenes --tta --out preds/
+    m3net-predict runs/x 000000.bin --dataset semantickitti --classes "road, car, person, tree"
 """
 from __future__ import annotations
 
@@ -72,6 +73,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--bev-extent", type=float, default=50.0, help="half-size of the BEV render in metres")
     parser.add_argument("--bev-resolution", type=float, default=0.1, help="metres per BEV pixel")
     parser.add_argument("--no-png", action="store_true", help="skip the BEV render")
+    parser.add_argument("--classes", default=None,
+                        help="open vocabulary (text-classifier models): label the scan in these classes instead, "
+                             "'road, car, person, tree' or a YAML of class -> prompts; writes <stem>_open_vocab.npy")
+    parser.add_argument("--as-dataset", default=None,
+                        help="with --classes: the trained dataset whose pipeline (voxel size, BatchNorm) reads a scan "
+                             "of a dataset the model was not trained on")
     return parser
 
 
@@ -85,6 +92,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         from m3net.viz import class_palette, render_bev, write_png
 
         run = load_run(args.checkpoint, ["eval.tta.enabled=true"] if args.tta else [], device=args.device, need_data=False)
+        if args.classes is not None:
+            from m3net.engine.open_vocab import predict_file_open_vocabulary
+
+            return predict_file_open_vocabulary(run, args.scan, args.dataset, args.classes, Path(args.out), _stem(Path(args.scan)),
+                                                as_dataset=args.as_dataset, png=not args.no_png,
+                                                bev=(args.bev_extent, args.bev_resolution))
         if args.dataset not in run.setup.names:
             print(f"m3net-predict: error: the model was trained on {run.setup.names}, not {args.dataset!r}", file=sys.stderr)
             return 2

@@ -97,16 +97,21 @@ model:
     momentum: 0.01
     sync: true             # all-reduce BN statistics across DDP ranks
   head:
-    type: linear         # classifier over the unified classes: linear (see m3net.models.heads.CLASSIFIERS)
-    dropout: 0.0
-    # ---- encoders branch (issues 10/11): classifier type and text-classifier options ------------
-    type: linear           # linear (today's) | text (cosine logits against frozen class text embeddings)
+    # The classifier: linear (one learnt weight vector per class) | text (logits <f, t_q> / tau: point
+    # features projected to the text space against the frozen text embeddings t_q of the classes'
+    # prompts; m3net.models.text_head). Logits of classes outside a sample's dataset are masked either way.
+    type: linear
+    # The classifier's classes (m3net.data.label_spaces): unified (classes merged by name, 30 for
+    # SemanticKITTI + nuScenes + Waymo) | per_dataset (every dataset's classes kept apart, 19 + 16 + 22 =
+    # 57, each with its own dataset's prompts: merged names such as vegetation / other-vehicle mean
+    # different things per dataset). Stored in checkpoints.
+    label_space: unified
+    dropout: 0.0           # dropout on the features before the classifier
     text:                  # type: text only
-      label_space: per_dataset  # per_dataset (57 classes, each dataset's own prompts) | unified (30 merged)
-      temperature: 0.07    # initial tau of logits <f, t> / tau (CLIP's init); learnt as log(1/tau), 1/tau <= 100
+      temperature: 0.07    # initial tau (CLIP's init); learnt as log(1/tau) with 1/tau <= 100
       learn_temperature: true
-      projection: linear   # point features -> text dimension: linear | mlp
-  # ---- encoders branch (issues 10/11): frozen encoders, local checkpoints only (nothing downloads) --
+      projection: linear   # point features -> text dimension: linear | mlp (Linear-ReLU-Linear)
+  # Frozen encoders, loaded from local checkpoints only (nothing downloads).
   image_encoder:           # E_img: images -> [C, H/stride, W/stride] features
     name: standin          # standin (fixed patch colour / gradient statistics, NOT CLIP or SAM) | clip | sam
     checkpoint: null       # clip: HF CLIP folder or open_clip .bin/.safetensors; sam: sam_vit_*.pth or HF folder
@@ -123,12 +128,13 @@ model:
     templates: null        # sentences with one {} per prompt; null = m3net.models.encoders.DEFAULT_TEMPLATES
     cache_dir: null        # text-embedding cache folder; null = ~/.cache/m3net/text_embeddings ($M3NET_TEXT_CACHE)
 
-# Weights of the alignment losses (0 = off). Not under `loss:`, whose every key is a segmentation term.
+# Label-space alignment (paper sec. 3.3, m3net.losses.label_alignment): loss weights, 0 = off. They need
+# model.head.type: text; v2t and i2p also need cameras.enabled (point-pixel pairs). Not under `loss:`,
+# whose every key is a segmentation term.
 alignment:
-  # ---- encoders branch (issue 11): label-space alignment ---------------------------------------
-  p2t: 0.0                 # L_p2t, class-wise point-text InfoNCE (m3net.losses.label_alignment)
-  v2t: 0.0                 # L_v2t, the same on pixel-text pairs (pixels take their paired point's label)
-  i2p: 0.0                 # L_i2p = 1 - cos(image logits, point logits) on point-pixel pairs
+  p2t: 0.0                 # L_p2t, class-wise point-text InfoNCE, negatives = the other classes of the voxel's dataset
+  v2t: 0.0                 # L_v2t, the same on pixel-text pairs (a pixel takes its paired point's label and dataset)
+  i2p: 0.0                 # L_i2p = 1 - cos(image logits, point logits) on point-pixel pairs (image side detached)
   label:
     pixel_projection: linear   # pixel features -> text space: linear (trainable) | identity (CLIP dense only; v2t must be 0)
 

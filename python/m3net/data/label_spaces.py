@@ -14,7 +14,9 @@ Two readings of the paper's "Q categories across datasets" (sec. 3.3), both offe
   language — ``car`` in one dataset and ``Car`` in another get nearly the same text embedding —
   instead of from a hand-made merge, which is the point of label-space alignment.
 
-The default for the text head is ``per_dataset`` (``model.head.text.label_space``). Both objects
+The choice is ``model.head.label_space`` (either classifier). The label-alignment presets
+(``m3net-dl``, ``m3net``, ``quickstart-dl``) use ``per_dataset``; ``base`` keeps ``unified`` so the
+linear-head presets and their checkpoints stay as they were. Both objects
 expose the same attributes (``names``, ``prompts``, ``dataset_to_unified``, ``class_mask``,
 ``to_unified``, ``num_classes``, ``label_maps``), where "unified id" means "classifier slot".
 """

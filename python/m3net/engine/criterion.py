@@ -47,9 +47,22 @@ def _segmentation(cfg: Mapping[str, Any], model: nn.Module) -> LossTerm:
     return SegmentationTerm(cfg["loss"], model.num_classes)
 
 
+def _label_term(name: str) -> Callable[[Mapping[str, Any], nn.Module], LossTerm | None]:
+    """The label-space alignment terms (``alignment.p2t`` / ``v2t`` / ``i2p``), m3net.engine.label_terms."""
+    def build(cfg: Mapping[str, Any], model: nn.Module) -> LossTerm | None:
+        from . import label_terms
+
+        return getattr(label_terms, f"build_{name}")(cfg, model)
+
+    return build
+
+
 # name -> builder(cfg, model) returning the term, or None when the config does not enable it.
 LOSS_TERMS: dict[str, Callable[[Mapping[str, Any], nn.Module], LossTerm | None]] = {
     "segmentation": _segmentation,
+    "p2t": _label_term("p2t"),
+    "v2t": _label_term("v2t"),
+    "i2p": _label_term("i2p"),
 }
 
 

@@ -165,6 +165,7 @@ class DataSetup:
     to_unified: dict[str, np.ndarray]
     class_names: dict[str, list[str]]
     label_space: Any = field(default=None, repr=False)
+    label_space_mode: str = "unified"  # unified | per_dataset: what a classifier slot ("unified id") means
     _readers: dict[tuple[str, str], Any] = field(default_factory=dict, repr=False)
 
     def reader(self, name: str, split: str) -> Any:
@@ -220,6 +221,7 @@ class DataSetup:
             "class_masks": self.class_masks.tolist(),
             "to_unified": {k: v.tolist() for k, v in self.to_unified.items()},
             "class_names": self.class_names,
+            "label_space": self.label_space_mode,
         }
 
 
@@ -255,7 +257,7 @@ def build_data_setup(cfg: Mapping[str, Any], meta: Mapping[str, Any] | None = No
 
     ``need_data=False`` (predicting single files): dataset roots are neither checked nor generated.
     """
-    from m3net.data.labels import UnifiedLabelSpace
+    from m3net.data.label_spaces import build_label_space
 
     data_cfg = cfg["data"]
     names = list(meta["names"]) if meta else [str(n) for n in data_cfg["datasets"]]
@@ -270,10 +272,13 @@ def build_data_setup(cfg: Mapping[str, Any], meta: Mapping[str, Any] | None = No
             synthetic.append(name)
     if synthetic and generate and need_data:
         ensure_synthetic_data(data_cfg, synthetic, log=log)
-    space = UnifiedLabelSpace(names)
+    # The classifier's classes: merged by name (unified) or every dataset's own (per_dataset); a
+    # checkpoint keeps the space it was trained in (checkpoints from before the choice: unified).
+    mode = str(meta.get("label_space", "unified")) if meta else str(cfg["model"]["head"].get("label_space", "unified"))
+    space = build_label_space(names, mode)
     if meta:
         if list(meta["unified_names"]) != list(space.names):
-            raise ValueError("the checkpoint's unified label space differs from this m3net version's label maps")
+            raise ValueError(f"the checkpoint's {mode} label space differs from this m3net version's label maps")
         feature_keys = list(meta["feature_keys"])
     else:
         feature_keys = [str(k) for k in data_cfg["features"]]
@@ -294,6 +299,7 @@ def build_data_setup(cfg: Mapping[str, Any], meta: Mapping[str, Any] | None = No
         to_unified={n: np.asarray(space.dataset_to_unified[n], dtype=np.int64) for n in names},
         class_names={n: list(space.label_maps[n].class_names) for n in names},
         label_space=space,
+        label_space_mode=mode,
     )
     if not meta:  # estimating offsets from data reads the train split with the run's own readers
         setup.ground_offsets, setup.ground_per_scan = _ground_offsets(data_cfg, setup)

@@ -55,7 +55,7 @@ def load_run(run_or_ckpt: str | Path, overrides: Sequence[str] = (), device: str
     dev = resolve_device(device or cfg.experiment.device)
     setup = build_data_setup(cfg, meta=state["meta"], generate=generate, need_data=need_data)
     model = build_model(cfg.model, torch.tensor(state["meta"]["class_masks"], dtype=torch.bool), cfg=cfg,
-                        dataset_names=setup.names, unified_names=setup.unified_names)
+                        dataset_names=setup.names, unified_names=setup.unified_names, checkpoint_state=state["model"])
     model.load_state_dict(state["model"])
     model.to(dev).eval()
     predictor = Predictor(model, setup, dev, cfg.eval.tta, amp=bool(cfg.train.amp))

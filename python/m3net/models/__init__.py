@@ -7,6 +7,7 @@ from .build import BACKBONES, build_backbone, build_model, build_norm_layer
 from .decoupled_norm import DecoupledBatchNorm, decoupled_norm_layer
 from .point_mlp import PointMLP
 from .segmentor import SegmentationOutput, Segmentor, mask_logits, voxel_majority_labels
+from . import pixel_text_head  # noqa: F401,E402  (registers the pixel_text auxiliary head of L_v2t / L_i2p)
 
 __all__ = [
     "BACKBONES",

@@ -91,16 +91,18 @@ def build_backbone(backbone_cfg: Mapping[str, Any], norm_layer: Callable[[int], 
 
 
 def build_model(model_cfg: Mapping[str, Any], class_masks: torch.Tensor, cfg: Mapping[str, Any] | None = None,
-                dataset_names: Sequence[str] = (), unified_names: Sequence[str] = ()) -> Segmentor:
+                dataset_names: Sequence[str] = (), unified_names: Sequence[str] = (),
+                checkpoint_state: Mapping[str, Any] | None = None) -> Segmentor:
     """The segmentor of ``model_cfg`` for datasets whose unified-class masks are ``class_masks`` [D, K].
 
     ``cfg`` (the whole config) lets plug-in heads read their own sections (see
-    :mod:`m3net.models.heads`); without it only ``model_cfg`` is seen.
+    :mod:`m3net.models.heads`); without it only ``model_cfg`` is seen. ``checkpoint_state``: the
+    state_dict the caller will load (heads may take buffers from it instead of computing them).
     """
     masks = torch.as_tensor(class_masks, dtype=torch.bool)
     norm_layer = build_norm_layer(model_cfg.get("norm", {}), num_domains=int(masks.shape[0]))
     backbone = build_backbone(model_cfg["backbone"], norm_layer)
     ctx = HeadContext(cfg=cfg if cfg is not None else {"model": model_cfg}, in_channels=int(backbone.out_channels),
                       norm_layer=norm_layer, class_masks=masks, dataset_names=tuple(dataset_names),
-                      unified_names=tuple(unified_names))
+                      unified_names=tuple(unified_names), checkpoint_state=checkpoint_state)
     return Segmentor(backbone, masks, classifier=build_classifier(ctx), aux_heads=build_aux_heads(ctx))

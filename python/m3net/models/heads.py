@@ -7,7 +7,8 @@ Heads are plug-ins: each is a builder in one of the two tables below, called wit
 one table entry; the segmentor, trainer and checkpoints need no change.
 
 - ``CLASSIFIERS[model.head.type](ctx)`` -> a module ``feats [M, C] -> logits [M, K]`` over the
-  unified classes (the segmentor masks the classes outside each voxel's dataset afterwards).
+  classifier's classes (``model.head.label_space``; the segmentor masks the classes outside each
+  voxel's dataset afterwards): ``linear`` or ``text`` (:mod:`m3net.models.text_head`).
 - ``AUX_HEADS[name](ctx)`` -> a module or ``None`` (not enabled by this config). An auxiliary head
   is called as ``head(features, batch, out) -> {name: Tensor}`` with the backbone's stride-1
   :class:`~m3net.sparse.SparseTensor`, the :class:`~m3net.data.collate.PointBatch` and the
@@ -37,7 +38,10 @@ class HeadContext:
         norm_layer: the run's ``norm_layer(C)`` factory (decoupled BatchNorm per dataset or shared).
         class_masks: ``[D, K]`` bool, the unified classes each dataset annotates.
         dataset_names: the run's datasets, in domain order (may be empty for bare models in tests).
-        unified_names: the unified class names, in class order (may be empty).
+        unified_names: the classifier's class names, in class order (may be empty).
+        checkpoint_state: the model ``state_dict`` about to be loaded into the built model (a run
+            restored from a checkpoint), else None. Builders may take buffers from it that they
+            would otherwise compute (the text classifier's class embeddings: no text encoder needed).
     """
 
     cfg: Mapping[str, Any]
@@ -46,6 +50,7 @@ class HeadContext:
     class_masks: torch.Tensor
     dataset_names: Sequence[str] = field(default_factory=tuple)
     unified_names: Sequence[str] = field(default_factory=tuple)
+    checkpoint_state: Mapping[str, Any] | None = None
 
     @property
     def num_classes(self) -> int:
@@ -70,8 +75,15 @@ def _linear_classifier(ctx: HeadContext) -> nn.Module:
     return nn.Sequential(nn.Dropout(dropout) if dropout else nn.Identity(), nn.Linear(ctx.in_channels, ctx.num_classes))
 
 
+def _text_classifier(ctx: HeadContext) -> nn.Module:
+    from .text_head import build_text_classifier
+
+    return build_text_classifier(ctx)
+
+
 CLASSIFIERS: dict[str, Callable[[HeadContext], nn.Module]] = {
     "linear": _linear_classifier,
+    "text": _text_classifier,
 }
 
 # name -> builder(ctx) returning the head, or None when the config does not enable it.

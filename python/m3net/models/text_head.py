@@ -9,7 +9,10 @@ Negatives stay inside each sample's own dataset the same way the linear head doe
 classes outside the row's dataset are set to -inf with the segmentor's class masks
 (:func:`m3net.models.segmentor.mask_logits`), either by the segmentor or here via ``class_mask``.
 ``head(features) -> [M, Q]`` is the linear head's call, so the segmentor switches by config
-(``model.head.type: linear | text``, :func:`build_head`).
+(``model.head.type: linear | text``): :func:`build_text_classifier` is ``CLASSIFIERS["text"]`` of
+:mod:`m3net.models.heads`; its classes are the run's label space (``model.head.label_space``), their
+embeddings come from :func:`m3net.models.encoders.class_text_embeddings` (cached) or, for a model
+restored from a checkpoint, from the checkpoint itself.
 
 The same module, with ``projection: linear | identity``, maps paired pixel features to text logits
 for L_v2t / L_i2p (``identity`` for CLIP dense features, which already live in the text space).
@@ -23,7 +26,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["HEAD_TYPES", "PROJECTIONS", "TextClassifierHead", "build_head"]
+__all__ = ["HEAD_TYPES", "PROJECTIONS", "TextClassifierHead", "build_head", "build_text_classifier", "run_class_embeddings"]
 
 HEAD_TYPES = ("linear", "text")
 PROJECTIONS = ("linear", "mlp", "identity")
@@ -131,3 +134,42 @@ def build_head(head_cfg: Optional[Mapping[str, Any]], in_channels: int, num_clas
     return TextClassifierHead(in_channels, class_embeddings, temperature=float(text.get("temperature", 0.07)),
                               learn_temperature=bool(text.get("learn_temperature", True)),
                               projection=str(text.get("projection", "linear")), dropout=dropout)
+
+
+def run_class_embeddings(ctx: Any, state_key: str = "head.class_embeddings", log: Any = print) -> Tensor:
+    """``[K, D]`` text embeddings of the run's classifier classes (a :class:`~m3net.models.heads.HeadContext`).
+
+    From ``ctx.checkpoint_state[state_key]`` when the model is being restored (no text encoder
+    needed), else the prompts of ``model.head.label_space`` over ``ctx.dataset_names`` through
+    ``model.text_encoder`` (:func:`~m3net.models.encoders.class_text_embeddings`, cached).
+    """
+    state = ctx.checkpoint_state
+    if state is not None and state_key in state:
+        embeddings = torch.as_tensor(state[state_key], dtype=torch.float32)
+        if embeddings.dim() != 2 or int(embeddings.shape[0]) != ctx.num_classes:
+            raise ValueError(f"checkpoint {state_key} is {tuple(embeddings.shape)}, expected [{ctx.num_classes}, D]")
+        return embeddings
+    from m3net.data.label_spaces import build_label_space
+
+    from .encoders import class_prompts_of, class_text_embeddings
+
+    if not ctx.dataset_names:
+        raise ValueError("model.head.type=text needs the run's datasets (HeadContext.dataset_names) to know the class prompts")
+    mode = str(ctx.section("model", "head").get("label_space", "unified"))
+    space = build_label_space(list(ctx.dataset_names), mode)
+    if ctx.unified_names and list(ctx.unified_names) != list(space.names):
+        raise ValueError(f"model.head.label_space={mode} gives {space.num_classes} classes {space.names[:3]}..., but the run's "
+                         f"classifier has {len(ctx.unified_names)} {list(ctx.unified_names)[:3]}...")
+    if space.num_classes != ctx.num_classes:
+        raise ValueError(f"model.head.label_space={mode} has {space.num_classes} classes, the class masks {ctx.num_classes}")
+    return class_text_embeddings(ctx.section("model", "text_encoder"), class_prompts_of(space), log=log).embeddings
+
+
+def build_text_classifier(ctx: Any) -> TextClassifierHead:
+    """``CLASSIFIERS["text"]``: the text-embedding classifier over the run's classes (``model.head``)."""
+    head_cfg = ctx.section("model", "head")
+    text = dict(head_cfg.get("text") or {})
+    return TextClassifierHead(ctx.in_channels, run_class_embeddings(ctx), temperature=float(text.get("temperature", 0.07)),
+                              learn_temperature=bool(text.get("learn_temperature", True)),
+                              projection=str(text.get("projection", "linear")),
+                              dropout=float(head_cfg.get("dropout", 0.0) or 0.0))

@@ -70,7 +70,7 @@ def test_head_context_carries_the_run_facts(monkeypatch):
 
 def test_unknown_classifier_type_is_refused():
     cfg = load_config("quickstart", ["model.backbone.name=point_mlp", "model.head.type=nonsense"])
-    with pytest.raises(ValueError, match="model.head.type must be one of \\['linear'\\], got 'nonsense'"):
+    with pytest.raises(ValueError, match="model.head.type must be one of \\[.linear., .text.\\], got 'nonsense'"):
         build_model(cfg.model, MASKS, cfg=cfg)
 
 

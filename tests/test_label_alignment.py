@@ -240,4 +240,4 @@ def test_base_config_builds_the_offline_defaults():
     assert isinstance(head[1], torch.nn.Linear)  # today's default stays the linear head
     weights = {k: cfg.alignment[k] for k in ("p2t", "v2t", "i2p")}
     loss = LabelAlignmentLoss(weights, cfg.alignment.label.pixel_projection)
-    assert loss.weights == {} and cfg.model.head.text.label_space == "per_dataset"
+    assert loss.weights == {} and cfg.model.head.label_space == "unified"  # base keeps the linear-head space

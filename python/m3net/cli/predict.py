@@ -94,10 +94,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         run = load_run(args.checkpoint, ["eval.tta.enabled=true"] if args.tta else [], device=args.device, need_data=False)
         if args.classes is not None:
             from m3net.engine.open_vocab import predict_file_open_vocabulary
+            from m3net.models.encoders import TextCacheError
 
-            return predict_file_open_vocabulary(run, args.scan, args.dataset, args.classes, Path(args.out), _stem(Path(args.scan)),
-                                                as_dataset=args.as_dataset, png=not args.no_png,
-                                                bev=(args.bev_extent, args.bev_resolution))
+            try:
+                return predict_file_open_vocabulary(run, args.scan, args.dataset, args.classes, Path(args.out),
+                                                    _stem(Path(args.scan)), as_dataset=args.as_dataset, png=not args.no_png,
+                                                    bev=(args.bev_extent, args.bev_resolution))
+            except (ValueError, TextCacheError) as exc:  # a linear-head model, a bad class list, no text encoder
+                print(f"m3net-predict: error: {exc}", file=sys.stderr)
+                return 2
         if args.dataset not in run.setup.names:
             print(f"m3net-predict: error: the model was trained on {run.setup.names}, not {args.dataset!r}", file=sys.stderr)
             return 2

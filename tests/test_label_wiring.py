@@ -8,6 +8,8 @@ no text encoder and can check every embedding by hand.
 """
 from __future__ import annotations
 
+import dataclasses
+import json
 import math
 import zlib
 from collections import Counter
@@ -152,7 +154,7 @@ def test_p2t_term_is_the_hand_computed_loss_on_the_model_output(fake_text):
     labels = voxel_labels_by_hand(batch.segment.tolist(), out.point2voxel.tolist(), out.voxel_logits.shape[0])
     expected = hand_p2t(logits, labels, out.voxel_domain.tolist(), setup.class_masks)
     assert float(parts["p2t"]) == pytest.approx(expected, rel=1e-5)
-    assert float(total) == pytest.approx(float(parts["cross_entropy"] + parts["lovasz"]) + 0.5 * expected, rel=1e-5)
+    assert float(total.detach()) == pytest.approx(float(parts["cross_entropy"] + parts["lovasz"]) + 0.5 * expected, rel=1e-5)
 
 
 def test_p2t_negatives_stay_in_the_batch_datasets_and_absent_classes_add_nothing(fake_text):
@@ -161,19 +163,22 @@ def test_p2t_negatives_stay_in_the_batch_datasets_and_absent_classes_add_nothing
     model.eval()
     term = build_criterion(cfg, model).terms["p2t"]
     batch = mixed_batch(domains=(0, 0), setup=setup)  # SemanticKITTI only, three of its classes present
-    base = float(term(batch, model(batch))[0])
+    out = model(batch)
+    base = float(term(batch, out)[0].detach())
     emb = model.head.class_embeddings
     kitti = set(np.flatnonzero(setup.class_masks[0]).tolist())
     present = set(batch.segment.tolist())
+    # A text every voxel is close to (cos ~ 1, logit ~ 1 / tau): a strong negative wherever it counts.
+    strong = torch.nn.functional.normalize(model.head.embed(out.features.feats).mean(0), dim=0).detach()
     # Another dataset's class: not a negative of SemanticKITTI voxels, moving its text changes nothing.
     other = np.flatnonzero(setup.class_masks[2])[0]
-    emb[other] = emb[sorted(present)[0]]
-    assert float(term(batch, model(batch))[0]) == pytest.approx(base, rel=1e-6)
+    emb[other] = strong
+    assert float(term(batch, model(batch))[0].detach()) == pytest.approx(base, rel=1e-6)
     # A SemanticKITTI class absent from the batch is still a negative: moving it changes the loss ...
     absent = sorted(kitti - present)[0]
-    emb[absent] = emb[sorted(present)[0]]
-    moved = float(term(batch, model(batch))[0])
-    assert moved != pytest.approx(base, rel=1e-4)
+    emb[absent] = strong
+    moved = float(term(batch, model(batch))[0].detach())
+    assert moved > base + 0.5
     # ... but it adds no term of its own: the number of terms is the present classes (hand formula).
     out = model(batch)
     labels = voxel_labels_by_hand(batch.segment.tolist(), out.point2voxel.tolist(), out.voxel_logits.shape[0])
@@ -182,11 +187,11 @@ def test_p2t_negatives_stay_in_the_batch_datasets_and_absent_classes_add_nothing
 
 
 def test_p2t_gradients_reach_the_point_branch_only(fake_text):
-    cfg = dl_cfg("alignment.p2t=1.0", "loss.cross_entropy=0", "loss.lovasz=0")
+    cfg = dl_cfg("alignment.p2t=1.0")
     setup, model = setup_and_model(cfg)
     batch = mixed_batch(setup=setup)
-    total, _ = build_criterion(cfg, model)(batch, model(batch))
-    total.backward()
+    loss, _ = build_criterion(cfg, model).terms["p2t"](batch, model(batch))
+    loss.backward()
     grads = {n: p.grad for n, p in model.named_parameters()}
     assert grads["head.logit_scale"] is not None and grads["head.projection.weight"].abs().sum() > 0
     assert any(n.startswith("backbone.") and g is not None and g.abs().sum() > 0 for n, g in grads.items())
@@ -234,8 +239,7 @@ def fake_pixels(monkeypatch):
 def test_v2t_and_i2p_terms_on_pairs_and_where_their_gradients_go(fake_text, fake_pixels):
     from m3net.losses.label_alignment import image_to_point_loss
 
-    cfg = dl_cfg("cameras.enabled=true", "alignment.p2t=0", "alignment.v2t=1.0", "alignment.i2p=1.0",
-                 "loss.cross_entropy=0", "loss.lovasz=0")
+    cfg = dl_cfg("cameras.enabled=true", "alignment.p2t=0", "alignment.v2t=1.0", "alignment.i2p=1.0")
     setup, model = setup_and_model(cfg)
     assert list(model.aux_heads) == ["pixels", "pixel_text"]
     criterion = build_criterion(cfg, model)
@@ -261,21 +265,19 @@ def test_v2t_and_i2p_terms_on_pairs_and_where_their_gradients_go(fake_text, fake
         cos.append(1 - float(a @ b / (a.norm() * b.norm())))
     assert float(parts["i2p"]) == pytest.approx(sum(cos) / len(cos), rel=1e-5)
 
-    def grads_of(weights):
+    def grads_of(name):
         model.zero_grad(set_to_none=True)
-        c = build_criterion(load_config("quickstart-dl", [*cfg_overrides, *weights]), model)
-        total, _ = c(batch, model(batch))
-        total.backward()
+        loss, _ = criterion.terms[name](batch, model(batch))
+        loss.backward()
         return {n: p.grad for n, p in model.named_parameters()}
 
-    cfg_overrides = ["model.backbone.name=point_mlp", "model.backbone.channels=[8, 8]", "cameras.enabled=true",
-                     "alignment.p2t=0", "loss.cross_entropy=0", "loss.lovasz=0"]
-    g = grads_of(["alignment.v2t=1.0", "alignment.i2p=0"])   # L_v2t: the pixel projection only
+    g = grads_of("v2t")   # L_v2t: the pixel projection (and its tau) only
     assert g["aux_heads.pixel_text.text.projection.weight"].abs().sum() > 0
     assert all(v is None for n, v in g.items() if not n.startswith("aux_heads.pixel_text"))
-    g = grads_of(["alignment.v2t=0", "alignment.i2p=1.0"])   # L_i2p: the point branch only (image side detached)
+    g = grads_of("i2p")   # L_i2p: the point branch only (image side detached)
     assert all(v is None for n, v in g.items() if n.startswith("aux_heads.pixel_text"))
     assert g["head.projection.weight"].abs().sum() > 0
+    assert any(n.startswith("backbone.") and v is not None and v.abs().sum() > 0 for n, v in g.items())
     assert image_to_point_loss(pixel_logits, point).requires_grad is False  # detached inputs stay detached
     model.eval()
     assert "pixel_text_logits" not in model(batch).extras  # prediction needs the point logits only
@@ -339,6 +341,13 @@ def test_training_checkpoint_and_prediction_without_the_text_encoder(trained_dl_
     labels = run.predictor.predict_scan(scan)
     assert labels.shape == (scan.num_points,) and labels.min() >= 0 and labels.max() < 22  # Waymo's own train ids
     assert np.array_equal(labels, trainer.predictor.predict_scan(scan))
+    # m3net-eval scores the restored text-head model on every dataset's own classes.
+    from m3net.cli import evaluate
+
+    assert evaluate.main([str(trainer.run_dir), "--json", str(trainer.run_dir / "eval.json"), "--no-per-class"]) == 0
+    scores = json.loads((trainer.run_dir / "eval.json").read_text())["datasets"]
+    assert sorted(scores) == sorted(DATASETS)
+    assert [len(scores[d]["per_class"]) for d in DATASETS] == [19, 16, 22]  # each dataset's own classes
     # Resume continues from the checkpoint (text embeddings again from it).
     resumed = Trainer(run.cfg, resume=trainer.run_dir / "checkpoints" / "last.pt")
     assert resumed.global_step == trainer.global_step
@@ -366,7 +375,7 @@ def test_open_vocabulary_with_the_training_classes_reproduces_the_supervised_pre
     other = free.predict_scan(scan, as_dataset="semantickitti")  # another trained pipeline reads it
     assert other.shape == ids.shape
     with pytest.raises(ValueError, match="not 'semanticposs'.*as-dataset"):
-        free._domain_scan(scan.__class__(**{**scan.__dict__, "dataset": "semanticposs"}), None)
+        free._domain_scan(dataclasses.replace(scan, dataset="semanticposs"), None)
 
 
 def test_predict_cli_classes(trained_dl_run, fake_text, tmp_path, tiny_run, capsys):

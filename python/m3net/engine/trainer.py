@@ -107,7 +107,8 @@ class Trainer:
         self.val_set = self.setup.joint_dataset(cfg.data.val_split, train=False, max_scans=cfg.data.eval_max_scans)
 
         model = build_model(cfg.model, torch.from_numpy(self.setup.class_masks), cfg=cfg,
-                            dataset_names=self.setup.names, unified_names=self.setup.unified_names).to(self.device)
+                            dataset_names=self.setup.names, unified_names=self.setup.unified_names,
+                            checkpoint_state=resume_state["model"] if resume_state is not None else None).to(self.device)
         self.model = model
         self.ddp_model: nn.Module = model
         if self.dist.world_size > 1:

@@ -7,8 +7,9 @@ MiniLM text embeddings, L_p2t, decoupled BN):
   validation scans in its own 22 classes (the usual evaluation);
 - ``zero-shot``: preset zeroshot-dl, trained on the SemanticKITTI- and nuScenes-like sensors only;
   the Waymo-like sensor's validation scans are then labelled in Waymo's 22 classes **by name**
-  (open-vocabulary prediction, m3net.engine.open_vocab), read through the SemanticKITTI-like
-  pipeline (--as-dataset; the held-out sensor has no pipeline or BatchNorm statistics of its own).
+  (open-vocabulary prediction, m3net.engine.open_vocab), read with the held-out
+  sensor's own voxel size and ground offset, with the SemanticKITTI-like sensor's BatchNorm
+  statistics (--as-dataset; the held-out sensor has none of its own).
   Two class lists: the bare class names, and the paper's Waymo prompts (class -> prompts).
 
 Reports mIoU and per-class IoU (Waymo's official absent-class policy), also the supervised runs'
@@ -87,7 +88,12 @@ def evaluate_zero_shot(run_dir: Path, classes, supervised_run: Path, as_dataset:
         scan = reader[i]
         pred = ov.predict_scan(scan, as_dataset=as_dataset)
         matrix.update(torch.from_numpy(pred), torch.from_numpy(scan.semantic))
-    return scores_of(matrix, names, HELD_OUT)
+    result = scores_of(matrix, names, HELD_OUT)
+    m = matrix.matrix
+    # Where each class's points went: the most frequent prediction and its share.
+    result["predicted_as"] = {names[g]: [names[int(m[g].argmax())], round(100 * float(m[g].max()) / float(m[g].sum()), 1)]
+                              for g in range(len(names)) if int(m[g].sum())}
+    return result
 
 
 def main() -> None:
@@ -96,16 +102,24 @@ def main() -> None:
     parser.add_argument("--runs", default="runs/bench_zero_shot")
     parser.add_argument("--as-dataset", default="semantickitti")
     parser.add_argument("--out", default="zero_shot.json")
+    parser.add_argument("--reuse", nargs=2, metavar=("SUPERVISED_RUN", "ZERO_SHOT_RUN"), default=None,
+                        help="evaluate these two finished runs instead of training (train times from --out if there)")
     parser.add_argument("overrides", nargs="*", help="config overrides for both runs")
     args = parser.parse_args()
     from m3net.data.labels import load_labelmaps
     from m3net.data.prompts import PAPER_PROMPTS
 
     result = {"environment": environment(), "epochs": args.epochs, "overrides": args.overrides}
-    sup_dir, sup_record, sup_s = train("quickstart-dl", args)
+    if args.reuse:
+        previous = json.loads(Path(args.out).read_text()) if Path(args.out).is_file() else {}
+        sup_dir, sup_s = Path(args.reuse[0]), previous.get("supervised", {}).get("train_s")
+        zs_dir, zs_s = Path(args.reuse[1]), previous.get("zero_shot_run", {}).get("train_s")
+        result.update({k: previous[k] for k in ("epochs", "overrides") if k in previous})
+    else:
+        sup_dir, _, sup_s = train("quickstart-dl", args)
+        zs_dir, _, zs_s = train("zeroshot-dl", args)
     result["supervised"] = {"run": str(sup_dir), "train_s": sup_s,
                             **{d: evaluate_supervised(sup_dir, d) for d in ("semantickitti", "nuscenes", HELD_OUT)}}
-    zs_dir, zs_record, zs_s = train("zeroshot-dl", args)
     result["zero_shot_run"] = {"run": str(zs_dir), "train_s": zs_s,
                                **{d: evaluate_supervised(zs_dir, d) for d in ("semantickitti", "nuscenes")}}
     waymo_names = list(load_labelmaps([HELD_OUT])[HELD_OUT].class_names)
@@ -114,7 +128,8 @@ def main() -> None:
                                                      args.as_dataset)
     Path(args.out).write_text(json.dumps(result, indent=1))
 
-    print(f"Zero-shot on the held-out SYNTHETIC Waymo-like sensor ({args.epochs} x 60 iterations per run), {environment()}\n")
+    print(f"Zero-shot on the held-out SYNTHETIC Waymo-like sensor ({result['epochs']} x 60 iterations per run, "
+          f"train {sup_s or 0:.0f} s + {zs_s or 0:.0f} s), {environment()}\n")
     print("| model | trained on | Waymo-like val mIoU % | SemanticKITTI-like | nuScenes-like |")
     print("|---|---|---|---|---|")
     s, z = result["supervised"], result["zero_shot_run"]
@@ -123,12 +138,13 @@ def main() -> None:
           f"{z['semantickitti']['miou']:.1f} | {z['nuscenes']['miou']:.1f} |")
     print(f"| zero-shot, paper prompts | SemanticKITTI + nuScenes | {result['zero_shot_prompts']['miou']:.1f} | - | - |")
     print("\nPer-class IoU % on the Waymo-like val scans (- = class absent from labels and predictions):\n")
-    print("| class | supervised | zero-shot names | zero-shot prompts |")
-    print("|---|---|---|---|")
+    print("| class | supervised | zero-shot names | zero-shot prompts | zero-shot names: most points predicted as |")
+    print("|---|---|---|---|---|")
     fmt = lambda v: "-" if v is None else f"{v:.1f}"  # noqa: E731
     for n in waymo_names:
+        went = result["zero_shot_names"]["predicted_as"].get(n)
         print(f"| {n} | {fmt(s[HELD_OUT]['iou'][n])} | {fmt(result['zero_shot_names']['iou'][n])} | "
-              f"{fmt(result['zero_shot_prompts']['iou'][n])} |")
+              f"{fmt(result['zero_shot_prompts']['iou'][n])} | {f'{went[0]} ({went[1]:.0f}%)' if went else '-'} |")
 
 
 if __name__ == "__main__":

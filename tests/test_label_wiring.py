@@ -372,10 +372,21 @@ def test_open_vocabulary_with_the_training_classes_reproduces_the_supervised_pre
     free = OpenVocabularyPredictor.from_run(run, "road, car, person, tree")
     ids = free.predict_scan(scan)
     assert ids.shape == (scan.num_points,) and set(np.unique(ids).tolist()) <= {0, 1, 2, 3}
-    other = free.predict_scan(scan, as_dataset="semantickitti")  # another trained pipeline reads it
-    assert other.shape == ids.shape
+    # A sensor the model never saw: its own geometry, a trained dataset's BatchNorm statistics.
+    from m3net.data.datasets import dataset_info
+    from m3net.engine.data_setup import resolve_voxel_size
+
+    held_out = dataclasses.replace(scan, dataset="semanticposs")
+    sample = free.sample_from_scan(held_out, as_dataset="waymo")
+    assert sample["domain"] == run.setup.names.index("waymo")
+    assert tuple(sample["voxel_size"]) == resolve_voxel_size(run.cfg.data, "semanticposs")
+    assert run.cfg.data.ground_alignment.mode == "sensor_height"
+    np.testing.assert_allclose(sample["coord"][:, 2], scan.points[:, 2] + dataset_info("semanticposs").sensor_height, atol=1e-5)
+    assert free.predict_scan(held_out, as_dataset="waymo").shape == ids.shape
     with pytest.raises(ValueError, match="not 'semanticposs'.*as-dataset"):
-        free._domain_scan(dataclasses.replace(scan, dataset="semanticposs"), None)
+        free.predict_scan(held_out)
+    with pytest.raises(ValueError, match="as_dataset must be one of"):
+        free.predict_scan(held_out, as_dataset="rellis3d")
 
 
 def test_predict_cli_classes(trained_dl_run, fake_text, tmp_path, tiny_run, capsys):

@@ -77,8 +77,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="open vocabulary (text-classifier models): label the scan in these classes instead, "
                              "'road, car, person, tree' or a YAML of class -> prompts; writes <stem>_open_vocab.npy")
     parser.add_argument("--as-dataset", default=None,
-                        help="with --classes: the trained dataset whose pipeline (voxel size, BatchNorm) reads a scan "
-                             "of a dataset the model was not trained on")
+                        help="with --classes, for a scan of a dataset the model was not trained on: the trained dataset "
+                             "whose BatchNorm statistics read it (its voxel size and ground offset stay its own)")
     return parser
 
 

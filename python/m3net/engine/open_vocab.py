@@ -8,9 +8,12 @@ and cache as training) gives a classifier over those names, with no retraining::
     ids = ov.predict_scan(scan)           # [N] int64 index into ov.class_names
 
 Every point may take any of the given classes (there is no dataset mask over a free class list).
-The scan goes through the pipeline of one of the run's datasets (voxel size, ground offset,
-per-dataset BatchNorm statistics): its own when the model was trained on it, else the one named
-by ``as_dataset`` (a held-out sensor has no pipeline of its own).
+A scan of one of the run's datasets goes through that dataset's trained pipeline. A scan of a
+dataset the model was not trained on keeps its own geometry -- its voxel size (the run's
+``data.voxel_size`` entry, else :class:`~m3net.data.datasets.DatasetInfo`'s) and the run's ground
+alignment applied with its own sensor height (or estimated on the scan itself for ``ransac``) --
+and borrows the per-dataset parts of the model (decoupled BatchNorm statistics) from the trained
+dataset named by ``as_dataset``.
 
 This is a best-effort extrapolation, not a trained classifier: names close to a trained class's
 prompts inherit its quality; names the text encoder places between trained classes, or classes
@@ -80,10 +83,12 @@ class OpenVocabularyPredictor:
         class_embeddings: ``[Q', D]`` text embeddings with the run's text encoder.
     """
 
-    def __init__(self, predictor: Predictor, class_names: Sequence[str], class_embeddings: torch.Tensor):
+    def __init__(self, predictor: Predictor, class_names: Sequence[str], class_embeddings: torch.Tensor,
+                 cfg: Mapping[str, Any] | None = None):
         if len(class_names) != int(class_embeddings.shape[0]):
             raise ValueError(f"{len(class_names)} class names for {int(class_embeddings.shape[0])} embeddings")
         self.base = predictor
+        self.cfg = cfg or {"data": {}}  # the run's config: held-out scans use its data.* settings
         self.class_names = [str(n) for n in class_names]
         self.model = open_vocabulary_model(predictor.model, class_embeddings.to(predictor.device))
 
@@ -93,22 +98,53 @@ class OpenVocabularyPredictor:
         from m3net.models.encoders import open_vocabulary_embeddings
 
         embedded = open_vocabulary_embeddings(run.cfg.model.text_encoder, classes, log=log)
-        return cls(run.predictor, embedded.names, embedded.embeddings)
+        return cls(run.predictor, embedded.names, embedded.embeddings, cfg=run.cfg)
 
     def _domain_scan(self, scan: "Scan", as_dataset: str | None) -> "Scan":
+        """``scan`` itself if the model knows its dataset; else checks ``as_dataset`` (see :meth:`sample_from_scan`)."""
         names = self.base.setup.names
-        target = as_dataset or scan.dataset
-        if target not in names:
-            hint = "" if as_dataset else " (pass as_dataset / --as-dataset: which trained dataset's pipeline to use)"
-            raise ValueError(f"the model was trained on {names}, not {target!r}{hint}")
-        if target == scan.dataset:
+        if scan.dataset in names:
             return scan
-        return dataclasses.replace(scan, dataset=target, semantic=None, instance=None)
+        if as_dataset is None:
+            raise ValueError(f"the model was trained on {names}, not {scan.dataset!r} (pass as_dataset / --as-dataset: "
+                             "the trained dataset whose BatchNorm statistics read it)")
+        if as_dataset not in names:
+            raise ValueError(f"as_dataset must be one of the model's datasets {names}, got {as_dataset!r}")
+        return scan
+
+    def sample_from_scan(self, scan: "Scan", as_dataset: str | None = None) -> dict:
+        """The model-ready sample: the run's eval pipeline, or the held-out geometry (module docstring)."""
+        scan = self._domain_scan(scan, as_dataset)
+        if scan.dataset in self.base.setup.names:
+            return self.base.sample_from_scan(scan)
+        from m3net.data.collate import input_features
+        from m3net.data.datasets import dataset_info
+        from m3net.data.sampler import scan_to_sample
+        from m3net.data.transforms import build_transforms
+
+        from .data_setup import resolve_voxel_size
+
+        cfg, name = self.cfg, scan.dataset
+        ground = cfg["data"].get("ground_alignment") or {}
+        mode = ground.get("mode", "none")
+        offset, per_scan = None, None
+        if mode == "sensor_height":
+            heights = ground.get("sensor_height")
+            height = heights.get(name) if isinstance(heights, Mapping) else heights
+            offset = [0.0, 0.0, float(dataset_info(name).sensor_height if height is None else height)]
+        elif mode != "none":
+            per_scan = mode  # estimated on this scan (no dataset statistics for a held-out sensor)
+        sample = scan_to_sample(dataclasses.replace(scan, semantic=None, instance=None),
+                                self.base.setup.names.index(as_dataset), None)
+        sample = build_transforms(None, None, offset, per_scan, train=False)(sample, np.random.default_rng(0))
+        sample["input"] = input_features(sample["coord"], sample["feat"], self.base.samples.feature_keys)
+        sample["voxel_size"] = np.asarray(resolve_voxel_size(cfg["data"], name), dtype=np.float64)
+        return sample
 
     @torch.no_grad()
     def predict_probs(self, scans: Sequence["Scan"], as_dataset: str | None = None) -> list[torch.Tensor]:
         """``[N_i, Q']`` float32 class probabilities (TTA-averaged) of every point of every scan (on the device)."""
-        samples = [self.base.sample_from_scan(self._domain_scan(scan, as_dataset)) for scan in scans]
+        samples = [self.sample_from_scan(scan, as_dataset) for scan in scans]
         batch = collate_samples(samples).to(self.base.device)
         was_training = self.base.model.training
         self.model.eval()  # the backbone is shared with the run's model: its mode is restored below

@@ -232,7 +232,8 @@ class FakePixels(torch.nn.Module):
 def fake_pixels(monkeypatch):
     import m3net.models.pixel_text_head as pixel_text_head
 
-    monkeypatch.setattr(heads, "AUX_HEADS", {"pixels": lambda ctx: FakePixels(), **heads.AUX_HEADS})
+    fake = {"pixels": lambda ctx: FakePixels()}
+    monkeypatch.setattr(heads, "AUX_HEADS", {**fake, **{k: v for k, v in heads.AUX_HEADS.items() if k != "pixels"}})
     monkeypatch.setattr(pixel_text_head, "_image_channels", lambda ctx: 5)
 
 

@@ -53,6 +53,11 @@ data:
   max_points: null         # cap on points per training scan (random subsample); null = all
   num_workers: 2
   eval_max_scans: null     # evaluate on the first K validation scans of each dataset; null = all
+  # Share of each dataset's labelled training frames a run keeps (transfer fine-tuning budgets):
+  # full | half | 10% | 1% | any P% or fraction in (0, 1]. Seeded, stratified by sequence; the
+  # list is written to <run>/label_budget/ (rule: m3net.data.budgets).
+  label_budget: full
+  label_budget_seed: 0
 
 augment:
   rotate_z: {enabled: true, p: 0.5, range: [-3.141592653589793, 3.141592653589793]}
@@ -62,6 +67,9 @@ augment:
   mix3d: {enabled: false, p: 0.5}          # union of two scans of the same dataset
 
 model:
+  # Initialise from a trained m3net run folder or checkpoint (transfer fine-tuning; weights only,
+  # shape-checked; see the transfer section); null = random initialisation.
+  init: null
   backbone:
     name: minkunet         # minkunet | point_mlp | ptv2
     in_channels: 4
@@ -143,21 +151,24 @@ loss:
   lovasz: 1.0
   label_smoothing: 0.0
 
-# -- cameras branch: cameras in the data path and feature-space alignment (issue 10) --------------
-# m3net.data.cameras, m3net.models.domain_aware, m3net.losses.feature_alignment. Inert until the
-# trainer wires them in (presets m3net-df / quickstart-df); the image encoder itself is `encoders`'.
+# Cameras in the data path and feature-space alignment (paper sec. 3.2). With cameras.enabled
+# every training sample carries its camera images (decoded once, resized to the image encoder's
+# input) or their cached features, and the model gets the `pixels` head (image features at the
+# point-pixel pairs, m3net.models.pixel_features); feature_alignment.enabled adds the projection
+# head + domain-aware module and the L_cma / L_v2p loss terms (presets m3net-df, quickstart-df).
 cameras:
-  enabled: false           # carry each sample's camera images (or cached features) to the batch
-  input_hw: null           # [H, W] images are resized to (null = the image encoder's input_hw)
-  resize: stretch          # stretch (each axis to input_hw) | letterbox (keep aspect, pad bottom/right, as SAM)
+  enabled: false           # carry each training sample's cameras to the batch and build the `pixels` head
+  input_hw: null           # [H, W] images are resized to; null = model.image_encoder.input_hw (the only other allowed value)
+  resize: stretch          # stretch (each axis to input_hw) | letterbox (keep aspect, pad bottom/right, as SAM; not with a feature cache)
   datasets: null           # datasets whose cameras are used; null = every one that has cameras
   missing_images: error    # error (name the absent image file) | skip (drop that camera)
   min_depth: 1.0           # metres in front of the camera a point must be to pair (nuScenes devkit: 1 m)
 feature_alignment:
-  weights: {cma: 1.0, v2p: 1.0}   # L_cma (eq. cos-loss1) and L_v2p (eq. cos-loss2); 0 disables a term
-  level: voxel             # voxel: a voxel's paired pixel features are averaged (one term per voxel) | pair
+  enabled: false           # projection head + domain-aware module + L_cma / L_v2p (needs cameras.enabled)
+  weights: {cma: 1.0, v2p: 1.0}   # L_cma (eq. cos-loss1) and L_v2p (eq. cos-loss2); 0 disables a term (v2p 0: no domain-aware module)
+  level: voxel             # voxel: a voxel's paired pixel features are averaged (one term per voxel) | pair: one term per pair
   projection:
-    channels: null         # c of the projected point features; null = the image encoder's out_channels
+    channels: null         # c of the projected point features; must be null (= the image features' channels)
     hidden: null           # null: one Linear (M3Net release); an int: Linear-ReLU-Linear
   domain_aware:            # eqs. fea-forward1/2; see the design note in m3net/models/domain_aware.py
     other_datasets: mean   # F~_v slots of the other datasets: mean (batch mean of their cameras) | zeros
@@ -165,6 +176,11 @@ feature_alignment:
     reduction: 4           # pooled-branch MLPs: c_v -> c_v / reduction -> c_v
     hidden: null           # output MLP width (1x1 convs c_v -> hidden -> c); null = c
     feature_hw: null       # [h, w]: average-pool the image maps first (memory); null = encoder's size
+
+# How model.init maps a checkpoint onto a model with other datasets (m3net.engine.transfer).
+transfer:
+  bn_init: mean            # decoupled-BN domain of a dataset the checkpoint lacks: mean (of its domains) | <dataset> (copy that one)
+  head_init: by_name       # by_name: classes whose unified name the checkpoint knows keep its classifier rows | fresh
 
 optimizer:
   name: adamw

@@ -2,7 +2,8 @@
 optimizer step) with the text classifier and each of L_p2t, L_v2t, L_i2p switched on alone, then
 all three, on the SAME batches and the same initial weights; plus the criterion's own time.
 
-Variants (all with model.head.type: text over the per-dataset label space, CE + Lovasz always on):
+Variants (all with model.head.type: text over the per-dataset label space, CE + Lovasz always on,
+the feature-space alignment off so only the label losses change):
     seg       no alignment loss (the text classifier's cost alone)
     p2t       + L_p2t           (points only)
     v2t       + L_v2t           (cameras on: pixels head + pixel_text head)
@@ -17,7 +18,8 @@ their values, and the GPU box has no MiniLM package. Image features: the configu
 (default the stand-in; not CLIP / SAM numbers).
 
 Usage:
-    python benchmarks/bench_label_losses.py --device cpu --preset quickstart-dl --steps 3 --out label_losses_cpu.json
+    python benchmarks/bench_label_losses.py --device cpu --preset quickstart-m3net --steps 3 --out label_losses_cpu.json \
+        train.batch_size=2 data.max_points=8000
     python benchmarks/bench_label_losses.py --device cuda --preset m3net-dl --steps 20 --out label_losses_cuda.json
 Writes a markdown table to stdout and the rows to --out (JSON); rows already in --out are kept
 (resumable: a variant measured before is skipped).
@@ -69,7 +71,7 @@ def measure(name: str, args, batches) -> dict:
     from m3net.engine.optim import build_optimizer
     from m3net.models import build_model
 
-    overrides = [*args.overrides, "alignment.p2t=0", "alignment.v2t=0", "alignment.i2p=0",
+    overrides = [*args.overrides, "alignment.p2t=0", "alignment.v2t=0", "alignment.i2p=0", "feature_alignment.enabled=false",
                  "model.head.type=text", "model.head.label_space=per_dataset"]
     overrides += [f"{k}={str(v).lower() if isinstance(v, bool) else v}" for k, v in VARIANTS[name].items()]
     cfg = load_config(args.preset, overrides)

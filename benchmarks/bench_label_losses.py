@@ -39,8 +39,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import environment  # noqa: E402
 
 VARIANTS = {
-    "seg": {},
-    "p2t": {"alignment.p2t": 1.0},
+    "seg": {"cameras.enabled": False},
+    "p2t": {"cameras.enabled": False, "alignment.p2t": 1.0},
     "seg+cams": {"cameras.enabled": True},
     "v2t": {"cameras.enabled": True, "alignment.v2t": 1.0},
     "i2p": {"cameras.enabled": True, "alignment.i2p": 1.0},

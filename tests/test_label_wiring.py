@@ -412,3 +412,40 @@ def test_predict_cli_classes(trained_dl_run, fake_text, tmp_path, tiny_run, caps
     assert predict.main([str(trainer.run_dir), scan_file, "--dataset", "semantickitti", "--classes", "road, , car",
                          "--out", str(tmp_path)]) == 2
     assert "empty class name" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("preset, classes, terms", [
+    ("m3net-dl", 57, {"segmentation", "p2t"}),
+    ("quickstart-dl", 57, {"segmentation", "p2t"}),
+    ("zeroshot-dl", 35, {"segmentation", "p2t"}),
+    ("m3net", 57, {"segmentation", "p2t", "v2t", "i2p", "cma", "v2p"}),
+    ("quickstart-m3net", 57, {"segmentation", "p2t", "v2t", "i2p", "cma", "v2p"}),
+])
+def test_label_presets_build_the_text_head_and_their_terms(fake_text, preset, classes, terms):
+    cfg = load_config(preset, ["model.backbone.name=point_mlp", "model.backbone.channels=[8, 8]"])
+    setup, model = setup_and_model(cfg)
+    assert isinstance(model.head, TextClassifierHead) and model.head.num_classes == classes
+    assert set(build_criterion(cfg, model).terms) == terms
+    if "v2t" in terms:
+        assert list(model.aux_heads)[0] == "pixels" and "pixel_text" in model.aux_heads
+
+
+def test_full_method_trains_with_real_pixel_pairs(fake_text, tiny_overrides, tmp_path):
+    """quickstart-m3net for 2 iterations: the pixels head's real pairs feed L_v2t / L_i2p."""
+    from m3net.engine import Trainer
+
+    trainer = Trainer(load_config("quickstart-m3net", tiny_overrides + [
+        "model.backbone.name=point_mlp", "model.backbone.channels=[16, 16]", f"experiment.output_dir={tmp_path}",
+        "train.log_interval=1"]))
+    seen = []
+    original = trainer.criterion.forward
+
+    def spy(batch, out):
+        seen.append(int(out.extras["pixel_pairs"].point_index.numel()))
+        return original(batch, out)
+
+    trainer.criterion.forward = spy
+    trainer.train()
+    assert seen and min(seen) > 0  # the synthetic scans have cameras: real pairs every step
+    lines = [line for line in (trainer.run_dir / "train.log").read_text().splitlines() if "loss_v2t=" in line]
+    assert lines and all("loss_i2p=" in line and "nan" not in line for line in lines)

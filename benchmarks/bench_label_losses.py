@@ -1,5 +1,5 @@
 """Step cost of the label-space alignment losses: one training step (forward, criterion, backward,
-optimizer step) with the text classifier and each of L_p2t, L_v2t, L_i2p switched on alone, then
+optimizer step) with the text classifier and L_p2t, L_v2t, L_v2t + L_i2p switched on, then
 all three, on the SAME batches and the same initial weights; plus the criterion's own time.
 
 Variants (all with model.head.type: text over the per-dataset label space, CE + Lovasz always on,
@@ -7,7 +7,8 @@ the feature-space alignment off so only the label losses change):
     seg       no alignment loss (the text classifier's cost alone)
     p2t       + L_p2t           (points only)
     v2t       + L_v2t           (cameras on: pixels head + pixel_text head)
-    i2p       + L_i2p           (cameras on)
+    v2t+i2p   + L_v2t + L_i2p   (L_i2p needs the pixel projection that L_v2t trains: its cost is
+                                 this row minus v2t)
     all       + L_p2t + L_v2t + L_i2p
 The camera variants also pay for the point-pixel pairs and the frozen image encoder (the
 ``pixels`` head): ``seg+cams`` times that alone, so the losses' own cost is the difference.
@@ -43,7 +44,7 @@ VARIANTS = {
     "p2t": {"cameras.enabled": False, "alignment.p2t": 1.0},
     "seg+cams": {"cameras.enabled": True},
     "v2t": {"cameras.enabled": True, "alignment.v2t": 1.0},
-    "i2p": {"cameras.enabled": True, "alignment.i2p": 1.0},
+    "v2t+i2p": {"cameras.enabled": True, "alignment.v2t": 1.0, "alignment.i2p": 1.0},
     "all": {"cameras.enabled": True, "alignment.p2t": 1.0, "alignment.v2t": 1.0, "alignment.i2p": 1.0},
 }
 
@@ -173,7 +174,7 @@ def main() -> None:
             continue
         d = r["device"]
         vs = f"{r['step_ms'] - base[d]:+.1f}" if d in base else "-"
-        vc = f"{r['step_ms'] - cams[d]:+.1f}" if d in cams and r["variant"] in ("v2t", "i2p", "all") else "-"
+        vc = f"{r['step_ms'] - cams[d]:+.1f}" if d in cams and r["variant"] in ("v2t", "v2t+i2p", "all") else "-"
         print(f"| {r['variant']} | {d} | {r['batch_size']} | {r['steps']} | {r['step_ms']:.1f} | {r['criterion_ms']:.1f} "
               f"| {vs} | {vc} | {r['pairs_per_batch']:.0f} |")
 

@@ -211,6 +211,9 @@ def test_label_terms_refuse_configs_that_cannot_work(fake_text):
     cfg = dl_cfg("alignment.v2t=1.0", "alignment.label.pixel_projection=identity")
     with pytest.raises(ValueError, match="would train nothing"):
         build_criterion(cfg, setup_and_model(cfg)[1])
+    cfg = dl_cfg("cameras.enabled=true", "alignment.i2p=1.0")  # the teacher's projection would stay random
+    with pytest.raises(ValueError, match="projection nothing trains"):
+        build_criterion(cfg, setup_and_model(cfg)[1])
     with pytest.raises(Exception, match="model.head.label_space"):
         dl_cfg("model.head.label_space=merged")
 

@@ -134,5 +134,10 @@ def build_i2p(cfg: Mapping[str, Any], model: nn.Module) -> ImageToPointTerm | No
     if not weight:
         return None
     _require_text_head(cfg, model, "i2p")
+    projection = ((cfg.get("alignment") or {}).get("label") or {}).get("pixel_projection", "linear")
+    if projection != "identity" and not _weight(cfg, "v2t"):
+        raise ValueError("alignment.i2p > 0 with alignment.v2t = 0 and a trainable pixel projection: the image logits "
+                         "(L_i2p's teacher) would come from a projection nothing trains. Set alignment.v2t > 0, or "
+                         "alignment.label.pixel_projection: identity for image features already in the text space (CLIP)")
     _require_pixels(cfg, model, "i2p")
     return ImageToPointTerm(weight)

@@ -46,7 +46,10 @@ class PixelTextHead(nn.Module):
     def __init__(self, in_channels: int, class_embeddings: Tensor, class_masks: Tensor, projection: str = "linear",
                  temperature: float = 0.07):
         super().__init__()
-        self.text = TextClassifierHead(in_channels, class_embeddings, temperature=temperature, projection=projection)
+        # identity: nothing here is trained (L_v2t is refused, L_i2p is scale-invariant and detached), so
+        # tau stays a buffer too -- no parameter without a gradient (DDP would stall on one).
+        self.text = TextClassifierHead(in_channels, class_embeddings, temperature=temperature, projection=projection,
+                                       learn_temperature=projection != "identity")
         self.register_buffer("class_masks", torch.as_tensor(class_masks, dtype=torch.bool), persistent=False)
 
     def forward(self, features: Any, batch: Any, out: Any) -> dict[str, Tensor]:

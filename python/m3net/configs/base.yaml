@@ -142,7 +142,7 @@ model:
 alignment:
   p2t: 0.0                 # L_p2t, class-wise point-text InfoNCE, negatives = the other classes of the voxel's dataset
   v2t: 0.0                 # L_v2t, the same on pixel-text pairs (a pixel takes its paired point's label and dataset)
-  i2p: 0.0                 # L_i2p = 1 - cos(image logits, point logits) on point-pixel pairs (image side detached)
+  i2p: 0.0                 # L_i2p = 1 - cos(image logits, point logits) on point-pixel pairs (image side detached; needs v2t > 0, which trains the pixel projection, or pixel_projection: identity)
   label:
     pixel_projection: linear   # pixel features -> text space: linear (trainable) | identity (CLIP dense only; v2t must be 0)
 

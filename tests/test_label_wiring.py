@@ -452,3 +452,20 @@ def test_full_method_trains_with_real_pixel_pairs(fake_text, tiny_overrides, tmp
     assert seen and min(seen) > 0  # the synthetic scans have cameras: real pairs every step
     lines = [line for line in (trainer.run_dir / "train.log").read_text().splitlines() if "loss_v2t=" in line]
     assert lines and all("loss_i2p=" in line and "nan" not in line for line in lines)
+
+
+def test_a_checkpoint_older_than_new_config_keys_still_loads(trained_dl_run, tmp_path):
+    """Keys added to base.yaml after a checkpoint was written are filled with their defaults (warned)."""
+    from m3net.engine.checkpoint import load_checkpoint, save_checkpoint
+    from m3net.engine.loaded_run import load_run
+
+    trainer, _ = trained_dl_run
+    state = load_checkpoint(trainer.run_dir / "checkpoints" / "last.pt", map_location="cpu")
+    del state["config"]["feature_alignment"]["enabled"]
+    del state["config"]["alignment"]["v2t"]
+    old = save_checkpoint(state, tmp_path / "old.pt")
+    with pytest.warns(UserWarning, match="predates 2 key.*alignment.v2t, feature_alignment.enabled"):
+        run = load_run(old, need_data=False)
+    assert run.cfg.feature_alignment.enabled is False and run.cfg.alignment.v2t == 0.0
+    scan = trainer.setup.reader("semantickitti", "val")[0]
+    assert np.array_equal(run.predictor.predict_scan(scan), trainer.predictor.predict_scan(scan))

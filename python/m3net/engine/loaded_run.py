@@ -1,9 +1,11 @@
 """Rebuild a trained model and its data pipeline from a checkpoint (for m3net-eval / m3net-predict)."""
 from __future__ import annotations
 
+import copy
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 import torch
 from torch import nn
@@ -15,7 +17,36 @@ from .data_setup import DataSetup, build_data_setup, resolve_device
 from .evaluator import Evaluator
 from .inference import Predictor
 
-__all__ = ["LoadedRun", "load_run"]
+__all__ = ["LoadedRun", "load_run", "with_new_keys"]
+
+
+def with_new_keys(stored: Mapping[str, Any], where: Path | str = "checkpoint") -> dict:
+    """A checkpoint's config with the ``base.yaml`` keys added since it was written, at their defaults.
+
+    New keys default to the behaviour before they existed (a feature off, ``model.head.label_space:
+    unified``), so an older checkpoint loads as it was trained; a warning names the keys filled in.
+    """
+    from m3net.config.loader import base_config_data
+    from m3net.config.schema import PER_DATASET
+
+    added: list[str] = []
+
+    def fill(node: Mapping[str, Any], defaults: Mapping[str, Any], prefix: str) -> dict:
+        out = dict(node)
+        for key, default in defaults.items():
+            dotted = f"{prefix}.{key}" if prefix else str(key)
+            if key not in out:
+                out[key] = copy.deepcopy(default)
+                added.append(dotted)
+            elif isinstance(default, Mapping) and isinstance(out[key], Mapping) and dotted not in PER_DATASET:
+                out[key] = fill(out[key], default, dotted)
+        return out
+
+    filled = fill(stored, base_config_data(), "")
+    if added:
+        warnings.warn(f"{where}: its config predates {len(added)} key(s) of this m3net version, filled in with their "
+                      f"defaults: {', '.join(added)}", stacklevel=3)
+    return filled
 
 
 @dataclass
@@ -51,7 +82,7 @@ def load_run(run_or_ckpt: str | Path, overrides: Sequence[str] = (), device: str
     state = checkpoint.state
     if "config" not in state or "meta" not in state:
         raise CheckpointError(checkpoint.path, "not an m3net training checkpoint (no config/meta)")
-    cfg = config_from_dict(state["config"], overrides)
+    cfg = config_from_dict(with_new_keys(state["config"], checkpoint.path), overrides)
     dev = resolve_device(device or cfg.experiment.device)
     setup = build_data_setup(cfg, meta=state["meta"], generate=generate, need_data=need_data)
     model = build_model(cfg.model, torch.tensor(state["meta"]["class_masks"], dtype=torch.bool), cfg=cfg,

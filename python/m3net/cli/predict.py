@@ -30,6 +30,7 @@ Examples::
     m3net-predict runs/x /data/kitti/sequences/08 --dataset semantickitti --out submission/
     m3net-predict runs/x /data/kitti --dataset semantickitti --split test --out submission/
     m3net-predict runs/x /data/nuscenes --dataset nuscenes --split test --tta --out nus-submission/
+    m3net-predict runs/x 000000.bin --dataset semantickitti --classes "road, car, person, tree"
 """
 from __future__ import annotations
 
@@ -75,7 +76,22 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--bev-resolution", type=float, default=0.1, help="metres per BEV pixel")
     parser.add_argument("--no-png", action="store_true", help="one scan: skip the pictures")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar / lines")
+    parser.add_argument("--classes", default=None,
+                        help="open vocabulary (text-classifier models): label the scan in these classes instead, "
+                             "'road, car, person, tree' or a YAML of class -> prompts; writes <stem>_open_vocab.npy")
+    parser.add_argument("--as-dataset", default=None,
+                        help="with --classes, for a scan of a dataset the model was not trained on: the trained dataset "
+                             "whose BatchNorm statistics read it (its voxel size and ground offset stay its own)")
     return parser
+
+
+def _stem(path: Path) -> str:
+    """A scan file's name without its scan suffix (000000.bin -> 000000)."""
+    name = path.name
+    for suffix in (".pcd.bin", ".bin", ".npy"):
+        if name.endswith(suffix):
+            return name[: -len(suffix)]
+    return name
 
 
 def _run_folder(checkpoint_path: Path) -> Path:
@@ -104,6 +120,21 @@ def main(argv: Sequence[str] | None = None) -> int:
         from m3net.viz.pictures import write_scan_pictures
 
         run = load_run(args.checkpoint, ["eval.tta.enabled=true"] if args.tta else [], device=args.device, need_data=False)
+        if args.classes is not None:
+            from m3net.engine.open_vocab import predict_file_open_vocabulary
+            from m3net.models.encoders import TextCacheError
+
+            if not Path(args.scan).is_file():
+                print("m3net-predict: error: --classes takes one scan file", file=sys.stderr)
+                return 2
+            out_dir = Path(args.out) if args.out else _run_folder(run.checkpoint_path) / "predictions"
+            try:
+                return predict_file_open_vocabulary(run, args.scan, args.dataset, args.classes, out_dir,
+                                                    _stem(Path(args.scan)), as_dataset=args.as_dataset, png=not args.no_png,
+                                                    bev=(args.bev_extent, args.bev_resolution))
+            except (ValueError, TextCacheError) as exc:  # a linear-head model, a bad class list, no text encoder
+                print(f"m3net-predict: error: {exc}", file=sys.stderr)
+                return 2
         if args.dataset not in run.setup.names:
             print(f"m3net-predict: error: the model was trained on {run.setup.names}, not {args.dataset!r}", file=sys.stderr)
             return 2

@@ -26,6 +26,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="config overrides, e.g. train.epochs=5")
     parser.add_argument("-c", "--config", default=None, help=f"preset name or YAML file (default: {DEFAULT_PRESET})")
+    parser.add_argument("--recipe", default=None, choices=("paper", "release"),
+                        help="training recipe applied before the overrides (m3net.config.recipes): the paper's "
+                             "(cosine, rotation p=1, Mix3D, decoder 256,128,64,64 k3) or the public release's")
     parser.add_argument("--resume", default=None, metavar="RUN_OR_CKPT", help="continue from a run folder's last.pt or a checkpoint")
     parser.add_argument("--run-dir", default=None, help="run folder (default: <experiment.output_dir>/<name>-<timestamp>)")
     parser.add_argument("--list-presets", action="store_true", help="print the packaged presets and exit")
@@ -50,10 +53,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         resume = None
         if args.resume:  # read once; a damaged last.pt falls back to the newest checkpoint that verifies
             resume = open_checkpoint(args.resume, prefer=("last.pt",), fallback=True, warn=cli_warning("m3net-train"))
+        from m3net.config.recipes import recipe_overrides
+
+        overrides = recipe_overrides(args.recipe) + list(args.overrides)
         if args.config or not resume:
-            cfg = load_config(args.config or DEFAULT_PRESET, args.overrides)
+            cfg = load_config(args.config or DEFAULT_PRESET, overrides)
         else:  # resume with the run's own config (plus any overrides)
-            cfg = config_from_dict(resume.state["config"], args.overrides)
+            cfg = config_from_dict(resume.state["config"], overrides)
         if args.print_config:
             print(yaml.safe_dump(cfg.to_dict(), sort_keys=False))
             return 0

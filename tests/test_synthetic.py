@@ -33,7 +33,8 @@ def test_round_trip_through_readers(synth_root, dataset):
     val = build_dataset(dataset, synth_root / dataset, "val", load_images=True)
     assert (len(train), len(val)) == (2, 1)
     label_map = load_labelmaps([dataset])[dataset]
-    expected_points = {"semantickitti": (90_000, 135_000), "nuscenes": (24_000, 40_000), "waymo": (70_000, 150_000)}
+    # Waymo: a 64 x 2650 range image like the real top LiDAR's (up to 169,600 returns).
+    expected_points = {"semantickitti": (90_000, 135_000), "nuscenes": (24_000, 40_000), "waymo": (90_000, 169_600)}
     expected_cameras = {"semantickitti": 1, "nuscenes": 6, "waymo": 5}
     for scan in (train[0], train[1], val[0]):
         lo, hi = expected_points[dataset]
@@ -214,3 +215,34 @@ def test_raycast_emits_no_runtime_warning():
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)
         synthesize_frame("semantickitti", np.random.default_rng([0, 0, 0, 16]), None, True)
+
+
+def test_nuscenes_sensor_follows_the_real_hdl32e(synth_root):
+    """Beam table, ego-roof occlusion, ring order and intensity bytes like the real nuScenes sweep."""
+    from m3net.data.synthetic.sensors import LIDARS
+
+    model = LIDARS["nuscenes"]
+    inclinations = np.asarray(model.inclinations_deg)
+    np.testing.assert_allclose(inclinations[[0, -1]], [10.67, -30.67], atol=1e-6)
+    assert model.columns == 1084
+    reader = build_dataset("nuscenes", synth_root / "nuscenes", "train")
+    scan = reader[0]
+    raw = np.fromfile(scan.source, dtype=np.float32).reshape(-1, 5)
+    ring, intensity = raw[:, 4].astype(int), raw[:, 3]
+    elevation = np.degrees(np.arctan2(raw[:, 2], np.hypot(raw[:, 0], raw[:, 1])))
+    far = np.hypot(raw[:, 0], raw[:, 1]) > 5
+    assert np.median(elevation[far & (ring == 31)]) > np.median(elevation[far & (ring == 20)])  # 0 = lowest beam
+    near = np.linalg.norm(raw[:, :3], axis=1) < 1.0  # the real sweep: the ego car's returns lie < 1 m away
+    assert 0.03 < near.mean() < 0.3 and np.all(ring[near] <= 8)  # only the lowest beams see the roof
+    assert np.all(scan.semantic[near] == -1)  # vehicle.ego: ignored by the label map
+    assert np.all(intensity == np.round(intensity)) and 0 <= intensity.min() and intensity.max() <= 255
+    assert np.median(intensity) < 40 and np.mean(intensity > 100) < 0.05  # diffuse 0..100, retro-reflectors above
+
+
+def test_synthetic_cache_folder_names_the_generator_version(tmp_path):
+    from m3net.config import load_config
+    from m3net.data.synthetic import GENERATOR_VERSION
+    from m3net.engine.data_setup import synthetic_root
+
+    cfg = load_config("quickstart", [f"data.synthetic.root={tmp_path}"])
+    assert synthetic_root(cfg.data).name.endswith(f"-g{GENERATOR_VERSION}")

@@ -67,13 +67,18 @@ SYNTHETIC_DATASETS = ("semantickitti", "nuscenes", "waymo")
 def synthetic_root(data_cfg: Mapping[str, Any]) -> Path:
     """The folder of the synthetic benchmark this config asks for.
 
-    ``<data.synthetic.root>/train<N>-val<M>-seed<S>[-img]`` (``$M3NET_SYNTHETIC_ROOT`` replaces the
-    base folder): one folder per generation setting, so changing scan counts never mixes data.
+    ``<data.synthetic.root>/train<N>-val<M>-seed<S>[-img]-g<V>`` (``$M3NET_SYNTHETIC_ROOT`` replaces the
+    base folder): one folder per generation setting and generator version
+    (``m3net.data.synthetic.GENERATOR_VERSION``), so changing scan counts never mixes data and a
+    cache written by an older generator is never reused.
     """
+    from m3net.data.synthetic import GENERATOR_VERSION
+
     syn = data_cfg["synthetic"]
     base = Path(os.environ.get("M3NET_SYNTHETIC_ROOT") or syn["root"]).expanduser()
     images = "-img" if syn.get("with_images", False) else ""
-    return base / f"train{int(syn['num_train'])}-val{int(syn['num_val'])}-seed{int(syn['seed'])}{images}"
+    return base / (f"train{int(syn['num_train'])}-val{int(syn['num_val'])}-seed{int(syn['seed'])}{images}"
+                   f"-g{GENERATOR_VERSION}")
 
 
 def ensure_synthetic_data(data_cfg: Mapping[str, Any], datasets: Sequence[str], log=print) -> Path:

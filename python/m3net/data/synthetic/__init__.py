@@ -19,9 +19,16 @@ from .scene import FINE_CLASSES, LAYOUTS, Scene, make_scene
 from .sensors import CAMERA_RIGS, LIDARS
 from .writers import SYNTHETIC_NOTE, WRITERS
 
-__all__ = ["FINE_CLASSES", "LAYOUTS", "SyntheticFrame", "generate", "make_scene", "synthesize_frame"]
+__all__ = ["FINE_CLASSES", "GENERATOR_VERSION", "LAYOUTS", "SyntheticFrame", "generate", "make_scene",
+           "synthesize_frame"]
 
 SUPPORTED = tuple(WRITERS)
+
+# Bumped whenever the generator's output changes for a given seed; part of the cache folder's name
+# (engine.data_setup.synthetic_root) so a cache written by an older generator is never reused.
+# 2: HDL-32E datasheet beams, 1084 columns, the nuScenes ego roof (vehicle.ego returns), Velodyne
+#    reflectivity bytes for nuScenes, Waymo 2650 columns and strength = tanh(raw intensity).
+GENERATOR_VERSION = 2
 
 _README = """# SYNTHETIC multi-sensor LiDAR segmentation benchmark
 
@@ -89,6 +96,7 @@ def generate(root, datasets: Sequence[str] = ("semantickitti", "nuscenes", "waym
         for d in datasets)
     (root / "SYNTHETIC_README.md").write_text(_README.format(note=SYNTHETIC_NOTE, seed=seed, rows=rows, counts=counts))
     meta = {"synthetic": True, "note": SYNTHETIC_NOTE, "seed": seed, "datasets": list(datasets), "counts": counts,
-            "with_images": with_images, "generator": "m3net.data.synthetic", "seconds": time.perf_counter() - started}
+            "with_images": with_images, "generator": "m3net.data.synthetic",
+            "generator_version": GENERATOR_VERSION, "seconds": time.perf_counter() - started}
     (root / "synthetic_meta.json").write_text(json.dumps(meta, indent=2))
     return counts

@@ -33,6 +33,10 @@ class LidarModel:
     max_range: float
     range_noise: float = 0.015  # m, 1 sigma
     dropout: float = 0.03  # random return loss
+    # The ego vehicle's roof around the sensor, an axis-aligned box (x0, x1, y0, y1, z0, z1) in the
+    # scene frame: rays that hit it return there and are labelled as the ego vehicle. None: the
+    # sensor sees none of its own car (KITTI's and Waymo's lowest beams clear the roof).
+    ego_box: tuple[float, float, float, float, float, float] | None = None
 
 
 def _two_block_hdl64() -> tuple[float, ...]:
@@ -51,11 +55,30 @@ def _height(dataset: str) -> float:
     return dataset_info(dataset).lidar_height
 
 
+def _hdl32e() -> tuple[float, ...]:
+    # HDL-32E datasheet: 32 lasers +10.67 ... -30.67 deg, 1.33 deg apart (the real nuScenes sweep in
+    # tests/data/realdata has its rings' far-return elevations at -21.4, -20.1, ... +10.7 deg).
+    return tuple(np.linspace(10.67, -30.67, 32).tolist())
+
+
+def _nuscenes_roof(mount: tuple[float, float, float]) -> tuple[float, float, float, float, float, float]:
+    # The real nuScenes sweep loses 82 / 71 / 60 / 52 / 47 / 26 / 12 / 4 % of the returns of its
+    # lowest eight beams (-30.7 ... -21.3 deg) to the ego car (returns < 1 m from the sensor). A roof
+    # 0.40 m below the sensor, +-0.63 m along x and +-0.84 m across, blocks 77 / 69 / 63 / 58 / 47 /
+    # 26 / 14 / 3 % of those beams' azimuths (least-squares fit of these three numbers).
+    x, y, z = mount
+    return (x - 0.63, x + 0.63, y - 0.84, y + 0.84, 0.3, z - 0.40)
+
+
+_NUSCENES_MOUNT = (0.94, 0.0, _height("nuscenes"))
+
 LIDARS: dict[str, LidarModel] = {
     "semantickitti": LidarModel("HDL-64E", _two_block_hdl64(), 2048, (0.0, 0.0, _height("semantickitti")), 120.0),
-    "nuscenes": LidarModel("HDL-32E", tuple(np.linspace(10.0, -30.0, 32).tolist()), 1200, (0.94, 0.0, _height("nuscenes")),
-                           70.0, range_noise=0.02),
-    "waymo": LidarModel("Waymo top LiDAR", _waymo_top(), 2048, (1.43, 0.0, _height("waymo")), 75.0, range_noise=0.01),
+    # 1084 columns: every ring of the real nuScenes sweep holds 1084 points (20 Hz).
+    "nuscenes": LidarModel("HDL-32E", _hdl32e(), 1084, _NUSCENES_MOUNT, 70.0, range_noise=0.02,
+                           ego_box=_nuscenes_roof(_NUSCENES_MOUNT)),
+    # 2650 columns per revolution (Waymo Open's top-LiDAR range image is 64 x 2650).
+    "waymo": LidarModel("Waymo top LiDAR", _waymo_top(), 2650, (1.43, 0.0, _height("waymo")), 75.0, range_noise=0.01),
 }
 
 
@@ -143,13 +166,20 @@ def _lidar_grid(model: LidarModel) -> RayGrid:
 
 @dataclass
 class LidarSweep:
-    """Returns of one revolution: scene-frame points, fine class, instance, reflectivity, ring."""
+    """Returns of one revolution: scene-frame points, fine class, instance, reflectivity, ring, and
+    whether the return is from the ego vehicle (its ``cls`` is then meaningless: writers label it as
+    the dataset's ego / ignore class)."""
 
     points: np.ndarray
     cls: np.ndarray
     inst: np.ndarray
     intensity: np.ndarray
     ring: np.ndarray
+    ego: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.ego is None:
+            self.ego = np.zeros(self.cls.shape[0], dtype=bool)
 
 
 # Reflectivity per fine class (retro-reflective signs and markings bright, dark asphalt low).
@@ -173,12 +203,24 @@ def scan_lidar(model: LidarModel, scene: Scene, rng: np.random.Generator, grid_c
         if grid_cache is not None:
             grid_cache[model.name] = grid
     hits = cast(grid, scene, model.max_range)
-    t = hits.t.reshape(-1)
+    t = hits.t.reshape(-1).copy()
+    all_dirs = grid.dirs.reshape(-1, 3)
+    normal = hits.normal.reshape(-1, 3).copy()
+    cls_all = hits.cls.reshape(-1).copy()
+    inst_all = hits.inst.reshape(-1).copy()
+    ego_all = np.zeros(t.shape[0], dtype=bool)
+    if model.ego_box is not None:  # the ego car's roof occludes the beams that reach it first
+        t_ego = _ray_box_entry(grid.origin, all_dirs, model.ego_box)
+        ego_all = t_ego < t
+        t[ego_all] = t_ego[ego_all]
+        normal[ego_all] = (0.0, 0.0, 1.0)
+        cls_all[ego_all] = FINE["car"]  # reflectivity of a car body; writers relabel ego returns
+        inst_all[ego_all] = 0
     keep = np.isfinite(t)
     keep &= rng.random(t.shape[0]) > model.dropout
-    dirs = grid.dirs.reshape(-1, 3)[keep]
-    normal = hits.normal.reshape(-1, 3)[keep]
-    cls = hits.cls.reshape(-1)[keep]
+    dirs = all_dirs[keep]
+    normal = normal[keep]
+    cls = cls_all[keep]
     rng_t = t[keep] + rng.normal(0.0, model.range_noise, keep.sum())
     cos_inc = np.abs(np.einsum("ij,ij->i", dirs, normal))
     reflect = _REFLECTIVITY[cls]
@@ -190,10 +232,31 @@ def scan_lidar(model: LidarModel, scene: Scene, rng: np.random.Generator, grid_c
     return LidarSweep(
         points=(grid.origin + rng_t[:, None] * dirs)[sel],
         cls=cls[sel],
-        inst=hits.inst.reshape(-1)[keep][sel],
+        inst=inst_all[keep][sel],
         intensity=np.clip(intensity[sel], 0.0, 1.0),
         ring=ring[sel],
+        ego=ego_all[keep][sel],
     )
+
+
+def _ray_box_entry(origin: np.ndarray, dirs: np.ndarray, box) -> np.ndarray:
+    """Distance along each unit ray to where it enters the axis-aligned ``box`` (inf: misses it)."""
+    lo, hi = np.asarray(box[0::2], dtype=np.float64), np.asarray(box[1::2], dtype=np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / dirs
+        t0, t1 = (lo - origin) * inv, (hi - origin) * inv
+    t_near = np.nanmax(np.minimum(t0, t1), axis=1)
+    t_far = np.nanmin(np.maximum(t0, t1), axis=1)
+    return np.where((t_far >= np.maximum(t_near, 0.0)) & (t_near > 0.0), t_near, np.inf)
+
+
+def velodyne_reflectivity(sweep: LidarSweep) -> np.ndarray:
+    """Velodyne's calibrated reflectivity byte (HDL-32E / nuScenes ``.pcd.bin`` intensity, 0..255):
+    diffuse surfaces 0..100 (percent), retro-reflectors (signs, lane paint, cones) 101..255. The real
+    nuScenes sweep in tests/data/realdata has a median of 12 and 99 % of its points below 101."""
+    retro = _REFLECTIVITY[sweep.cls] > 0.7
+    value = np.where(retro & ~sweep.ego, 101.0 + 154.0 * sweep.intensity, 100.0 * np.minimum(sweep.intensity, 1.0))
+    return np.clip(np.round(value), 0, 255)
 
 
 def camera_grid(camera: CameraModel, cam_to_scene: np.ndarray, subsample: int) -> RayGrid:

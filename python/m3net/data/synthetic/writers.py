@@ -14,7 +14,7 @@ import numpy as np
 from ..labels import load_labelmaps
 from .frame import SyntheticFrame
 from .scene import FINE
-from .sensors import LIDARS, yaw_matrix
+from .sensors import LIDARS, velodyne_reflectivity, yaw_matrix
 from .taxonomy import raw_id_table
 
 __all__ = ["KittiWriter", "NuScenesWriter", "SemanticPOSSWriter", "SynLiDARWriter", "WaymoWriter", "WRITERS",
@@ -66,6 +66,11 @@ def _is_thing(dataset: str, raw: np.ndarray) -> np.ndarray:
     return (train >= 0) & label_map.thing_mask[np.clip(train, 0, None)]
 
 
+def _raw_id_by_name(dataset: str, raw_name: str) -> int:
+    label_map = load_labelmaps([dataset])[dataset]
+    return next(raw for raw, name in label_map.raw_classes.items() if name == raw_name)
+
+
 def _write_readme(root: Path, text: str) -> None:
     root.mkdir(parents=True, exist_ok=True)
     (root / "SYNTHETIC_README.md").write_text(f"# SYNTHETIC dataset\n\n{SYNTHETIC_NOTE}\n\n{text}\n")
@@ -81,6 +86,10 @@ class KittiWriter:
     dataset = "semantickitti"
     sequences = {"train": "00", "val": "08"}
     layout_note = "Layout: SemanticKITTI odometry (sequences/XX/...); train = sequence 00, val = 08."
+    # KITTI's remission is brighter than the shared reflectivity model: the three real KITTI scans of
+    # tests/data/realdata/kitti_object_vis (not the labelled SemanticKITTI scan used to score
+    # sim-to-real) have median remission 0.26-0.30, the generator's raw value 0.15.
+    remission_gain = 1.9
 
     def __init__(self, root: Path, seed: int = 0):
         self.root = root
@@ -95,7 +104,8 @@ class KittiWriter:
         name = f"{index:06d}"
         mount = np.asarray(LIDARS[self.dataset].mount)
         sweep = frame.sweep
-        points = np.concatenate([sweep.points - mount, sweep.intensity[:, None]], axis=1).astype(np.float32)
+        remission = np.clip(self.remission_gain * sweep.intensity, 0.0, 1.0)
+        points = np.concatenate([sweep.points - mount, remission[:, None]], axis=1).astype(np.float32)
         (seq_dir / "velodyne").mkdir(parents=True, exist_ok=True)
         (seq_dir / "labels").mkdir(parents=True, exist_ok=True)
         points.tofile(seq_dir / "velodyne" / f"{name}.bin")
@@ -128,6 +138,7 @@ class SemanticPOSSWriter(KittiWriter):
     sequences = {"train": "00", "val": "02"}
     layout_note = ("Layout: SemanticPOSS (sequences/XX/{velodyne,labels}); 40-beam Pandora; train = sequence 00, "
                    "val = 02 (the reader's CENet split).")
+    remission_gain = 1.0
 
 
 class SynLiDARWriter(KittiWriter):
@@ -137,6 +148,7 @@ class SynLiDARWriter(KittiWriter):
     sequences = {"train": "00", "val": "12"}
     layout_note = ("Layout: SynLiDAR (sequences/XX/{velodyne,labels}, 32 native raw classes); SynLiDAR has no official "
                    "val split: the val frames go to sequence 12 (both are in the reader's 'all' split).")
+    remission_gain = 1.0
 
 
 class WaymoWriter:
@@ -159,7 +171,9 @@ class WaymoWriter:
         sweep = frame.sweep
         raw = raw_id_table(self.dataset)[sweep.cls]
         np.save(frame_dir / "coord.npy", sweep.points.astype(np.float32))
-        np.save(frame_dir / "strength.npy", np.tanh(2.0 * sweep.intensity).astype(np.float32).reshape(-1, 1))
+        # Pointcept's strength.npy is tanh(Waymo's raw intensity); diffuse raw intensities lie around
+        # 0.1-0.3 (the real Waymo points in tests/data/realdata: median 0.13-0.24), like ours.
+        np.save(frame_dir / "strength.npy", np.tanh(sweep.intensity).astype(np.float32).reshape(-1, 1))
         np.save(frame_dir / "segment.npy", (raw - 1).astype(np.int32))  # Pointcept convention: raw - 1
         np.save(frame_dir / "instance.npy", np.where(_thing_like_waymo(sweep.cls), sweep.inst, 0).astype(np.int32))
         np.save(frame_dir / "pose.npy", np.eye(4, dtype=np.float32))
@@ -238,13 +252,15 @@ class NuScenesWriter:
         lidar_calib = self._calibrated("LIDAR_TOP", "lidar", lidar_rot, mount, [])
         sweep = frame.sweep
         points_lidar = (sweep.points - mount) @ lidar_rot  # = R^T (p - t) row-wise
-        raw_intensity = np.round(sweep.intensity * 255.0)
-        data = np.concatenate([points_lidar, raw_intensity[:, None], (sweep.ring % 32)[:, None]], axis=1).astype(np.float32)
+        raw_intensity = velodyne_reflectivity(sweep)  # 0..100 diffuse, 101..255 retro-reflective
+        beams = len(LIDARS[self.dataset].inclinations_deg)
+        ring = beams - 1 - sweep.ring  # the nuScenes ring column counts from the lowest beam (0 = -30.67 deg)
+        data = np.concatenate([points_lidar, raw_intensity[:, None], ring[:, None]], axis=1).astype(np.float32)
         lidar_file = f"samples/LIDAR_TOP/synthetic__LIDAR_TOP__{timestamp}.pcd.bin"
         lidar_token = self._sample_data(sample_token, lidar_calib, lidar_file, timestamp, ego_to_global, 0, 0)
         (self.root / lidar_file).parent.mkdir(parents=True, exist_ok=True)
         data.tofile(self.root / lidar_file)
-        raw = raw_id_table(self.dataset)[sweep.cls]
+        raw = np.where(sweep.ego, _raw_id_by_name(self.dataset, "vehicle.ego"), raw_id_table(self.dataset)[sweep.cls])
         inst = np.where(_is_thing(self.dataset, raw), sweep.inst, 0)
         for kind, suffix in (("lidarseg", "_lidarseg.bin"), ("panoptic", "_panoptic.npz")):
             filename = f"{kind}/{self.version}/{lidar_token}{suffix}"

@@ -338,6 +338,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--time-budget", type=float, default=None, metavar="S",
                         help="start no cell that would not finish within S seconds of the start (estimated from "
                              "finished cells); finished cells are kept")
+    parser.add_argument("--previous", action="append", default=[], metavar="RESULTS_JSON",
+                        help="results.json of an earlier call (same recipe and scale): its finished cells are kept")
     parser.add_argument("--synthetic-root", default=None, help="synthetic data folder (default: <out>/synthetic)")
     parser.add_argument("--keep-checkpoints", action="store_true", help="keep each cell's checkpoints")
     parser.add_argument("--report-only", action="store_true", help="rewrite table / claims / radar from results.json")
@@ -383,6 +385,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         raise SystemExit(f"ablation: {out}/results.json holds cells of recipe {data['meta'].get('recipe')}, scale "
                          f"{data['meta'].get('scale')} ({data['meta'].get('budget')}); use another --out")
     data["meta"] = {**data["meta"], **meta} if data["meta"] else meta
+    for previous in args.previous:  # cells finished by earlier calls (the GPU machine starts bare)
+        try:
+            old = json.loads(Path(previous).read_text())
+            old["meta"], old["cells"]
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise SystemExit(f"ablation: --previous {previous}: not a readable results.json ({exc})")
+        if (old["meta"].get("recipe"), old["meta"].get("scale"), old["meta"].get("budget")) != (args.recipe, args.scale, budget):
+            raise SystemExit(f"ablation: {previous} is of recipe {old['meta'].get('recipe')}, scale "
+                             f"{old['meta'].get('scale')} ({old['meta'].get('budget')}), not this run's")
+        for key, cell in old["cells"].items():
+            if not cell.get("skipped") and key not in data["cells"]:
+                data["cells"][key] = cell
     save_results(out, data)
 
     presets = set(list_presets())

@@ -91,6 +91,9 @@ def test_driver_trains_resumes_and_skips_missing_presets(tmp_path):
 
     second = _driver(out, rows)  # everything finished: nothing is trained again
     assert "started" not in second
+    # a bare machine given the earlier call's results.json trains nothing either
+    fresh = _driver(tmp_path / "fresh", rows, "--previous", str(out / "results.json"))
+    assert "started" not in fresh and "| naive | 1 |" in (tmp_path / "fresh" / "table.md").read_text()
     lost = results["cells"].pop("naive/s0")  # a cell lost (e.g. the call ended): only it is trained again
     (out / "results.json").write_text(json.dumps(results))
     third = _driver(out, rows)

@@ -1,6 +1,22 @@
 """Sensor models of the SYNTHETIC benchmark: LiDARs and camera rigs that emulate each dataset.
 
 All poses are in the scene frame (ego frame at the LiDAR timestamp, origin on the ground).
+
+How close the sensors are to the real ones (checked against the real scans in tests/data/realdata;
+generator version 2, see ``GENERATOR_VERSION``):
+
+- emulated: beam count and vertical FOV (HDL-64E two blocks +2 ... -24.8 deg; HDL-32E +10.67 ...
+  -30.67 deg; Waymo top +2.4 ... -17.6 deg), columns per ring (2048 / 1084 / 2650), mounting
+  heights (``DatasetInfo.lidar_height``) and frames (Waymo: vehicle frame, origin on the ground),
+  ranges, the nuScenes ego roof that hides most of the lowest HDL-32E beams (``vehicle.ego``
+  returns < 1 m away, as in the real sweep), each dataset's intensity encoding and level (KITTI
+  remission 0..1, nuScenes Velodyne reflectivity bytes with a median near 12/255, Waymo
+  tanh(raw)), and each dataset's own taxonomy (``taxonomy.py``).
+- not emulated: nuScenes' no-return points (the real sweep stores every missing return as a point
+  near the origin, ~24 % of its 34,688 points), Waymo's four short-range LiDARs and second returns,
+  per-laser intensity calibration, and any difference in the scenes themselves (every sensor sees
+  the same procedural urban / suburban / highway mix, while the real datasets were recorded in
+  different cities).
 """
 from __future__ import annotations
 

@@ -82,13 +82,16 @@ SCALES: dict[str, dict[str, Any]] = {
     "tiny": {"num_train": 2, "num_val": 1, "epochs": 1, "iters": 2, "batch": 2, "voxel": (0.3, 0.6, 0.3),
              "shared_voxel": 0.3, "range": 30.0, "width": 0.25, "layers": [1] * 8, "eval_max_scans": 1,
              "workers": 0},
-    # CPU, quickstart-sized data (40 + 8 scans, 30 m), a half-width one-block MinkUNet.
-    "cpu": {"num_train": 40, "num_val": 8, "epochs": 4, "iters": 50, "batch": 4, "voxel": (0.3, 0.6, 0.3),
-            "shared_voxel": 0.3, "range": 30.0, "width": 0.5, "layers": [1] * 8, "eval_max_scans": None,
-            "workers": 0},
-    # One H100 call (~9 min for the 24 cells at 4 jobs): see RESULTS.md "Ablation" for the sizing.
-    "gpu": {"num_train": 40, "num_val": 8, "epochs": 6, "iters": 50, "batch": 4, "voxel": (0.15, 0.3, 0.15),
-            "shared_voxel": 0.15, "range": 30.0, "width": 0.5, "layers": [1, 1, 2, 2, 1, 1, 1, 1],
+    # CPU: the quickstart's data (40 + 8 scans, 30 m, 0.3 / 0.6 / 0.3 m) and its narrow one-block
+    # MinkUNet (channels given outright: the recipe's decoder widths are not kept at this size).
+    "cpu": {"num_train": 40, "num_val": 8, "epochs": 3, "iters": 40, "batch": 4, "voxel": (0.3, 0.6, 0.3),
+            "shared_voxel": 0.3, "range": 30.0, "width": 1.0, "channels": [16, 16, 32, 64, 64, 32, 32, 32],
+            "layers": [1] * 8, "eval_max_scans": None, "workers": 0},
+    # H100, 16 cores: the recipe's full-width MinkUNet (fewer blocks), voxels half the quickstart's so
+    # that the 32-beam rings are sparse at the naive row's single size, 250 iterations of batch 4.
+    # RESULTS.md ("Ablation") says how many cells one 9-minute call is expected to finish.
+    "gpu": {"num_train": 40, "num_val": 8, "epochs": 5, "iters": 50, "batch": 4, "voxel": (0.15, 0.3, 0.15),
+            "shared_voxel": 0.15, "range": 30.0, "width": 1.0, "layers": [1, 1, 2, 2, 1, 1, 1, 1],
             "eval_max_scans": None, "workers": 2},
 }
 
@@ -99,7 +102,7 @@ def scale_overrides(scale: dict[str, Any], recipe: str | None, device: str, seed
     from m3net.config.recipes import RECIPES
 
     base_channels = RECIPES[recipe or "release"]["model.backbone.channels"]
-    channels = [max(4, int(round(c * scale["width"] / 4)) * 4) for c in base_channels]
+    channels = scale.get("channels") or [max(4, int(round(c * scale["width"] / 4)) * 4) for c in base_channels]
     r = float(scale["range"])
     voxel = dict(zip(DATASETS, scale["voxel"]))
     return [
@@ -375,7 +378,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     syn_root = Path(args.synthetic_root or out / "synthetic").resolve()
     budget = (f"{scale['epochs']} x {scale['iters']} iterations of batch {scale['batch']}, "
               f"{scale['num_train']} + {scale['num_val']} scans per sensor, voxels {scale['voxel']} / naive "
-              f"{scale['shared_voxel']} m, {scale['range']} m range, width x{scale['width']}")
+              f"{scale['shared_voxel']} m, {scale['range']} m range, "
+              + (f"channels {scale['channels']}" if scale.get("channels") else f"width x{scale['width']}")
+              + f", blocks {scale['layers']}")
     meta = {"recipe": args.recipe, "scale": args.scale, "budget": budget, "seeds": seeds, "jobs": jobs,
             "threads": threads, "command": " ".join([Path(sys.executable).name, *sys.argv]),
             "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
@@ -460,7 +465,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 data["cells"][key] = cell
                 save_results(out, data)
                 scores = ", ".join(f"{SHORT.get(k, k)} {100 * v['mIoU']:.1f}" for k, v in cell["datasets"].items())
-                print(f"[ablation] finished {key} in {cell['wall_s']:.0f} s: mIoU {scores}", flush=True)
+                print(f"[ablation] finished {key} in {cell['wall_s']:.0f} s ({cell['steps'] / cell['wall_s']:.2f} steps/s "
+                      f"incl. start-up and evaluation, {len(running)} other cell(s) running): mIoU {scores}", flush=True)
             else:
                 failed += 1
                 tail = (out / "runs" / f"{key.replace('/', '-')}.log").read_text().splitlines()[-15:]

@@ -344,6 +344,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--previous", action="append", default=[], metavar="RESULTS_JSON",
                         help="results.json of an earlier call (same recipe and scale): its finished cells are kept")
     parser.add_argument("--synthetic-root", default=None, help="synthetic data folder (default: <out>/synthetic)")
+    parser.add_argument("--runs-dir", default=None, help="cells' run folders and logs (default: <out>/runs); keep "
+                                                          "<out> to the few report files when it must travel back")
     parser.add_argument("--keep-checkpoints", action="store_true", help="keep each cell's checkpoints")
     parser.add_argument("--report-only", action="store_true", help="rewrite table / claims / radar from results.json")
     parser.add_argument("--run-cell", default=None, help=argparse.SUPPRESS)
@@ -354,6 +356,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.run_cell:
         return run_cell(Path(args.run_cell))
+    start = time.perf_counter()  # --time-budget counts from here (data generation included)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     rows = load_rows(args.rows)
@@ -376,6 +379,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     jobs = max(1, args.jobs)
     threads = args.threads or max(1, (os.cpu_count() or 1) // jobs)
     syn_root = Path(args.synthetic_root or out / "synthetic").resolve()
+    runs = Path(args.runs_dir or out / "runs").resolve()
     budget = (f"{scale['epochs']} x {scale['iters']} iterations of batch {scale['batch']}, "
               f"{scale['num_train']} + {scale['num_val']} scans per sensor, voxels {scale['voxel']} / naive "
               f"{scale['shared_voxel']} m, {scale['range']} m range, "
@@ -425,7 +429,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     if pending:  # the shared synthetic data, generated once before the cells start
         cfg = load_config(pending[0][1]["preset"], pending[0][3])
         ensure_synthetic_data(cfg.data, DATASETS, log=lambda m: print(f"[ablation] {m}", flush=True))
-    start = time.perf_counter()
     running: dict[str, tuple[subprocess.Popen, float, Any]] = {}
     durations: list[float] = []
     failed = 0
@@ -439,12 +442,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                 pending = []
                 break
             pending.pop(0)
-            run_dir = (out / "runs" / key.replace("/", "-")).resolve()
+            run_dir = runs / key.replace("/", "-")
             run_dir.parent.mkdir(parents=True, exist_ok=True)
-            spec = out / "runs" / f"{key.replace('/', '-')}.json"
+            spec = runs / f"{key.replace('/', '-')}.json"
             spec.write_text(json.dumps({"preset": row["preset"], "overrides": overrides, "run_dir": str(run_dir),
                                         "delete_checkpoints": not args.keep_checkpoints}))
-            log = open(out / "runs" / f"{key.replace('/', '-')}.log", "w")
+            log = open(runs / f"{key.replace('/', '-')}.log", "w")
             env = {**os.environ, "OMP_NUM_THREADS": str(threads), "PYTHONUNBUFFERED": "1"}
             proc = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "--run-cell", str(spec)],
                                     stdout=log, stderr=subprocess.STDOUT, env=env, cwd=REPO)
@@ -457,7 +460,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 continue
             log.close()
             del running[key]
-            run_dir = (out / "runs" / key.replace("/", "-"))
+            run_dir = runs / key.replace("/", "-")
             result_file = run_dir / "cell_result.json"
             if proc.returncode == 0 and result_file.is_file():
                 cell = json.loads(result_file.read_text())
@@ -469,7 +472,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                       f"incl. start-up and evaluation, {len(running)} other cell(s) running): mIoU {scores}", flush=True)
             else:
                 failed += 1
-                tail = (out / "runs" / f"{key.replace('/', '-')}.log").read_text().splitlines()[-15:]
+                tail = (runs / f"{key.replace('/', '-')}.log").read_text().splitlines()[-15:]
                 print(f"[ablation] FAILED {key} (exit {proc.returncode}); log tail:\n  " + "\n  ".join(tail), flush=True)
     print(write_report(out, rows, data))
     return 1 if failed else 0

@@ -88,9 +88,9 @@ SCALES: dict[str, dict[str, Any]] = {
             "shared_voxel": 0.3, "range": 30.0, "width": 1.0, "channels": [16, 16, 32, 64, 64, 32, 32, 32],
             "layers": [1] * 8, "eval_max_scans": None, "workers": 0},
     # H100, 16 cores: the recipe's full-width MinkUNet (fewer blocks), voxels half the quickstart's so
-    # that the 32-beam rings are sparse at the naive row's single size, 250 iterations of batch 4.
-    # RESULTS.md ("Ablation") says how many cells one 9-minute call is expected to finish.
-    "gpu": {"num_train": 40, "num_val": 8, "epochs": 5, "iters": 50, "batch": 4, "voxel": (0.15, 0.3, 0.15),
+    # that the 32-beam rings are sparse at the naive row's single size, 120 iterations of batch 4 (the
+    # CPU measurement's budget). RESULTS.md ("Ablation") says what one 9-minute call can finish.
+    "gpu": {"num_train": 40, "num_val": 8, "epochs": 3, "iters": 40, "batch": 4, "voxel": (0.15, 0.3, 0.15),
             "shared_voxel": 0.15, "range": 30.0, "width": 1.0, "layers": [1, 1, 2, 2, 1, 1, 1, 1],
             "eval_max_scans": None, "workers": 2},
 }

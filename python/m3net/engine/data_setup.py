@@ -72,17 +72,21 @@ SYNTHETIC_TRANSFER_DATASETS = ("semanticposs", "synlidar")
 def synthetic_root(data_cfg: Mapping[str, Any], transfer: bool = False) -> Path:
     """The folder of the synthetic benchmark this config asks for.
 
-    ``<data.synthetic.root>/train<N>-val<M>-seed<S>[-img]`` (``$M3NET_SYNTHETIC_ROOT`` replaces the
-    base folder): one folder per generation setting, so changing scan counts never mixes data.
-    ``transfer=True``: the folder of the synthetic transfer sensors (``...-transfer``, no images).
+    ``<data.synthetic.root>/train<N>-val<M>-seed<S>[-img]-g<V>`` (``$M3NET_SYNTHETIC_ROOT`` replaces the
+    base folder): one folder per generation setting and generator version
+    (``m3net.data.synthetic.GENERATOR_VERSION``), so changing scan counts never mixes data and a
+    cache written by an older generator is never reused.
+    ``transfer=True``: the folder of the synthetic transfer sensors (``...-transfer-g<V>``, no images).
     """
+    from m3net.data.synthetic import GENERATOR_VERSION
+
     syn = data_cfg["synthetic"]
     base = Path(os.environ.get("M3NET_SYNTHETIC_ROOT") or syn["root"]).expanduser()
     stem = f"train{int(syn['num_train'])}-val{int(syn['num_val'])}-seed{int(syn['seed'])}"
     if transfer:
-        return base / f"{stem}-transfer"
+        return base / f"{stem}-transfer-g{GENERATOR_VERSION}"
     images = "-img" if syn.get("with_images", False) else ""
-    return base / f"{stem}{images}"
+    return base / f"{stem}{images}-g{GENERATOR_VERSION}"
 
 
 def ensure_synthetic_data(data_cfg: Mapping[str, Any], datasets: Sequence[str], log=print) -> Path:

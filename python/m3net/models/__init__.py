@@ -10,6 +10,7 @@ from .segmentor import SegmentationOutput, Segmentor, mask_logits, voxel_majorit
 # Auxiliary heads register themselves in m3net.models.heads.AUX_HEADS on import (`pixels` first).
 from . import pixel_features as _pixel_features  # noqa: F401,E402
 from . import feature_alignment_head as _feature_alignment_head  # noqa: F401,E402
+from . import pixel_text_head as _pixel_text_head  # noqa: F401,E402  (after pixels: L_v2t / L_i2p)
 from . import instance as _instance  # noqa: F401  (registers AUX_HEADS["instance"])
 
 __all__ = [

@@ -142,3 +142,35 @@ def test_df_training_steps_on_cuda_with_amp(df_overrides, tmp_path):
         assert 0.0 < logged["loss_cma"] < 2.0 and 0.0 <= logged["loss_v2p"] < 2.0
     assert trainer.model.aux_heads["pixels"].encoder.device.type == "cuda"
     trainer.close()
+
+
+@pytest.mark.parametrize("jitter", [False, True])
+def test_training_samples_keep_the_point_pixel_correspondence(df_overrides, jitter):
+    """The trainer's data path (data_setup: clip, ground offset, rotation, scale, flip, [jitter], resize):
+    every point pairs with the same pixel as without augmentation. Jitter is not composed into
+    lidar2img (per-point noise, clipped at 2 cm): it may move a pixel by a fraction of one."""
+    import numpy as np
+
+    from m3net.data.cameras import point_pixel_pairs
+    from m3net.data.collate import collate_samples
+    from m3net.engine.data_setup import build_data_setup
+
+    cfg = load_config("quickstart-df", [*df_overrides, "data.max_points=null", "augment.rotate_z.p=1.0",
+                                        "augment.flip.p=1.0", f"augment.jitter.enabled={str(jitter).lower()}"])
+    setup = build_data_setup(cfg, log=lambda m: None)
+    augmented = setup.joint_dataset(cfg.data.train_split, train=True, aug_cfg=cfg.augment)
+    plain = setup.joint_dataset(cfg.data.train_split, train=True, aug_cfg=None)
+    assert augmented.cameras is not None and setup.joint_dataset(cfg.data.val_split, train=False).cameras is None
+    for domain in range(len(setup.names)):
+        a, b = (collate_samples([ds[(domain, 0, 7)]]) for ds in (augmented, plain))
+        assert a.num_points == b.num_points and not torch.allclose(a.coord, b.coord, atol=0.1)  # the points moved
+        pa, pb = point_pixel_pairs(a), point_pixel_pairs(b)
+        ka = (pa.point_index * 64 + pa.camera_index).numpy()
+        kb = (pb.point_index * 64 + pb.camera_index).numpy()
+        common, i, j = np.intersect1d(ka, kb, assume_unique=True, return_indices=True)
+        assert len(common) > 100 and len(common) >= 0.98 * max(len(ka), len(kb))
+        err = (pa.uv[i] - pb.uv[j]).abs().max(dim=1).values
+        if jitter:
+            assert float(err.median()) < 0.05 and float(err.max()) < 1.0
+        else:
+            assert float(err.max()) < 2e-3

@@ -102,6 +102,12 @@ def test_feature_cache_feeds_training_and_another_encoders_cache_is_refused(df_o
                                           f"model.image_encoder.feature_cache={tmp_path / 'cache'}"])
     with pytest.raises(FeatureCacheMismatch, match="standin-patchstats-v1-p16"):
         build_camera_loader(other, log=lambda m: None)
+    from m3net.cli.train import main as train_main
+
+    with pytest.raises(SystemExit) as stop:  # the command: one error line, exit code 2, no run folder
+        train_main(["--config", "quickstart-df", *df_overrides, "model.image_encoder.patch=8",
+                    f"model.image_encoder.feature_cache={tmp_path / 'cache'}", f"experiment.output_dir={tmp_path / 'bad'}"])
+    assert stop.value.code == 2 and not (tmp_path / "bad").exists()
     letterbox = load_config("quickstart-df", [*df_overrides, "cameras.resize=letterbox",
                                               f"model.image_encoder.feature_cache={tmp_path / 'cache'}"])
     with pytest.raises(ValueError, match="stretch"):

@@ -18,6 +18,7 @@ def cli_warning(prog: str):
 def cli_errors(prog: str) -> Iterator[None]:
     """Turn user errors (bad config keys, missing datasets/checkpoints, bad files, no CUDA) into one clear line."""
     from m3net.config import ConfigError
+    from m3net.data.feature_cache import FeatureCacheError
     from m3net.data.scan import DataFormatError
     from m3net.engine.checkpoint import CheckpointError
     from m3net.engine.data_setup import DatasetRootError
@@ -25,7 +26,8 @@ def cli_errors(prog: str) -> Iterator[None]:
 
     try:
         yield
-    except (ConfigError, CheckpointError, DatasetRootError, DataFormatError, RunDirError, FileNotFoundError) as exc:
+    except (ConfigError, CheckpointError, DatasetRootError, DataFormatError, RunDirError, FileNotFoundError,
+            FeatureCacheError) as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         raise SystemExit(2) from None
     except RuntimeError as exc:

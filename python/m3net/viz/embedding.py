@@ -300,7 +300,8 @@ def main(argv: Sequence[str] | None = None, prog: str = "python -m m3net.viz.emb
     else:
         cam_cfg = cfg.to_dict()
         source = image_feature_source(cfg.model.image_encoder)
-        image_title = f"image features F_v at pairs ({source.description.split(',')[0]})"
+        name = source.encoder.name if source.encoder is not None else f"cache {Path(source.cache_root).name}"
+        image_title = f"image features F_v at pairs\n({name}{', a stand-in' if name.startswith('standin') else ''})"
         pixels = getattr(models[-1][1], "aux_heads", {})
         if "pixels" in pixels:
             encode = pixels["pixels"].image_maps

@@ -150,13 +150,15 @@ def test_edge_cases():
     # Every point in a bin of its own: scikit-learn seeds from the points themselves. Here that
     # matters: the bin seed at 1.0 would reach both points and merge them, the points do not.
     two = np.array([[0.0], [1.4]])
-    want = sklearn_labels(two, 1.0)
+    with pytest.warns(UserWarning, match="Binning data failed"):  # scikit-learn says it falls back
+        want = sklearn_labels(two, 1.0)
     assert len(set(want)) == 2
     np.testing.assert_array_equal(mean_shift(torch.from_numpy(two), 1.0).labels.numpy(), want)
     # No bin reaches min_bin_freq: scikit-learn raises; we return no centre and -1 everywhere.
     none = mean_shift(torch.from_numpy(blobs(50, 3, 2, 0.5, seed=5)), 1.0, min_bin_freq=1000)
     assert none.centers.shape == (0, 3) and (none.labels == -1).all()
-    with pytest.raises(ValueError):
+    # scikit-learn first warns that binning failed, then finds no seed and raises.
+    with pytest.raises(ValueError), pytest.warns(UserWarning, match="Binning data failed"):
         sklearn_labels(blobs(50, 3, 2, 0.5, seed=5), 1.0, min_bin_freq=1000)
 
 
@@ -198,6 +200,8 @@ def test_opcheck():
         torch.library.opcheck(torch.ops.m3net.mean_shift.default, case)
 
 
+# torch.compile's own machinery (dynamo) touches torch.jit.script_method on torch 2.13, which warns.
+@pytest.mark.filterwarnings("ignore:`torch.jit.script_method` is deprecated:DeprecationWarning")
 def test_torch_compile_smoke():
     x = torch.from_numpy(blobs(300, 3, 3, 0.5, seed=9))
     batch = torch.zeros(300, dtype=torch.long)

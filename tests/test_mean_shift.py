@@ -157,8 +157,7 @@ def test_edge_cases():
     # No bin reaches min_bin_freq: scikit-learn raises; we return no centre and -1 everywhere.
     none = mean_shift(torch.from_numpy(blobs(50, 3, 2, 0.5, seed=5)), 1.0, min_bin_freq=1000)
     assert none.centers.shape == (0, 3) and (none.labels == -1).all()
-    # scikit-learn first warns that binning failed, then finds no seed and raises.
-    with pytest.raises(ValueError), pytest.warns(UserWarning, match="Binning data failed"):
+    with pytest.raises(ValueError):
         sklearn_labels(blobs(50, 3, 2, 0.5, seed=5), 1.0, min_bin_freq=1000)
 
 

@@ -3,14 +3,14 @@
 # data generation. Same method as m3net-data; smaller scans (30 m), coarser voxels (kept in the
 # paper's 1:2:1 SemanticKITTI:nuScenes:Waymo ratio), a narrow one-block-per-stage MinkUNet and a
 # short schedule. The GPU presets (m3net-data, naive-joint, single-*) keep the paper's sizes.
-# Measured on the 2-core dev VM (torch 2.13 CPU, `m3net-train` with no arguments, fresh data
-# folder): 11 min 23 s wall clock in total (34 s data generation, ~10.5 min for 600 iterations,
-# 9 s evaluation on all points of 8 val scans per sensor), peak RSS 1.2 GB; val mIoU
-# SemanticKITTI 53.4 / nuScenes 39.7 / Waymo 43.8 % (chance: 5.3 / 6.3 / 4.5 %).
+# Measured on the 2-core dev VM (torch 2.13 CPU): synthetic generator v1, idle machine: 11 min 23 s
+# wall clock in total, val mIoU SemanticKITTI 53.4 / nuScenes 39.7 / Waymo 43.8 %; generator v2
+# (2026-12-18, num_threads=1, cores shared with a test-suite run): 29 min 57 s, 53.7 / 36.8 / 45.6 %
+# (chance: 5.3 / 6.3 / 4.5 %). Peak RSS 1.2-1.3 GB. README "Two commands" has the table.
 # On a machine shared with other CPU jobs, experiment.num_threads=1 avoids OpenMP oversubscription
 # (two-thread runs competing for two cores can slow down by 10x).
 _base_: m3net-data
-description: "the default: M3Net data-space alignment on the SYNTHETIC benchmark, sized for a CPU (~11 min on 2 cores)"
+description: "the default: M3Net data-space alignment on the SYNTHETIC benchmark, sized for a CPU (11-30 min on 2 cores)"
 experiment:
   name: quickstart
 data:

@@ -400,7 +400,7 @@ def test_predict_cli_classes(trained_dl_run, fake_text, tmp_path, tiny_run, caps
     scan_file = trainer.setup.reader("semantickitti", "val")[0].source
     assert predict.main([str(trainer.run_dir), scan_file, "--dataset", "semantickitti", "--classes", "road, car, tree",
                          "--out", str(tmp_path), "--no-png"]) == 0
-    stem = predict._stem(__import__("pathlib").Path(scan_file))
+    stem = __import__("pathlib").Path(scan_file).name.split(".")[0]  # 000123.bin -> 000123
     ids = np.load(tmp_path / f"{stem}_open_vocab.npy")
     assert (tmp_path / f"{stem}_open_vocab_classes.txt").read_text().split("\n")[:3] == ["road", "car", "tree"]
     assert ids.dtype == np.int32 and ids.max() < 3

@@ -85,15 +85,6 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _stem(path: Path) -> str:
-    """A scan file's name without its scan suffix (000000.bin -> 000000)."""
-    name = path.name
-    for suffix in (".pcd.bin", ".bin", ".npy"):
-        if name.endswith(suffix):
-            return name[: -len(suffix)]
-    return name
-
-
 def _run_folder(checkpoint_path: Path) -> Path:
     path = Path(checkpoint_path).resolve()
     return path.parent.parent if path.parent.name == "checkpoints" else path.parent
@@ -121,6 +112,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         run = load_run(args.checkpoint, ["eval.tta.enabled=true"] if args.tta else [], device=args.device, need_data=False)
         if args.classes is not None:
+            from m3net.engine.batch_predict import scan_stem
             from m3net.engine.open_vocab import predict_file_open_vocabulary
             from m3net.models.encoders import TextCacheError
 
@@ -130,7 +122,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             out_dir = Path(args.out) if args.out else _run_folder(run.checkpoint_path) / "predictions"
             try:
                 return predict_file_open_vocabulary(run, args.scan, args.dataset, args.classes, out_dir,
-                                                    _stem(Path(args.scan)), as_dataset=args.as_dataset, png=not args.no_png,
+                                                    scan_stem(Path(args.scan)), as_dataset=args.as_dataset, png=not args.no_png,
                                                     bev=(args.bev_extent, args.bev_resolution))
             except (ValueError, TextCacheError) as exc:  # a linear-head model, a bad class list, no text encoder
                 print(f"m3net-predict: error: {exc}", file=sys.stderr)

@@ -230,7 +230,8 @@ def is_synthetic_path(path: str | Path) -> bool:
     return any((parent / "SYNTHETIC_README.md").is_file() for parent in list(path.parents)[:6])
 
 
-def _stem(path: Path) -> str:
+def scan_stem(path: Path) -> str:
+    """A scan file's name without its scan suffix (000000.bin -> 000000)."""
     name = path.name
     for suffix in (".pcd.bin", ".bin", ".npy"):
         if name.endswith(suffix):
@@ -246,9 +247,9 @@ def _file_jobs(layout: SubmissionLayout, paths: Sequence[Path], sequence: Option
     fmt = layout.info.file_format
     for index, path in enumerate(paths):
         if fmt == "kitti":
-            jobs.append(PredictionJob(path.name, index, layout.kitti(_stem(path), sequence)))
+            jobs.append(PredictionJob(path.name, index, layout.kitti(scan_stem(path), sequence)))
         elif fmt == "nuscenes":
-            semantic, panoptic = layout.nuscenes(_stem(path))
+            semantic, panoptic = layout.nuscenes(scan_stem(path))
             jobs.append(PredictionJob(path.name, index, semantic, panoptic))
         else:
             frame = path if path.is_dir() else path.parent
@@ -292,10 +293,10 @@ def _reader_jobs(layout: SubmissionLayout, reader) -> list[PredictionJob]:
                                       layout.waymo(frame_dir.name, frame_dir.parent.name)))
         elif isinstance(frame, tuple) and len(frame) == 2:  # (bin path, sequence)
             path, sequence = frame
-            jobs.append(PredictionJob(f"{sequence}/{Path(path).name}", index, layout.kitti(_stem(Path(path)), str(sequence))))
+            jobs.append(PredictionJob(f"{sequence}/{Path(path).name}", index, layout.kitti(scan_stem(Path(path)), str(sequence))))
         else:  # a flat reader (e.g. KITTI object): one file per frame
             path = Path(frame[0] if isinstance(frame, tuple) else frame)
-            jobs.append(PredictionJob(path.name, index, layout.kitti(_stem(path), None)))
+            jobs.append(PredictionJob(path.name, index, layout.kitti(scan_stem(path), None)))
     return jobs
 
 

@@ -90,3 +90,18 @@ def tiny_run(tiny_overrides, tmp_path_factory) -> Path:
     trainer = Trainer(load_config("quickstart", tiny_overrides + overrides))
     trainer.train()
     return trainer.run_dir
+
+
+def hand_infonce(logits, labels, groups, masks) -> float:
+    """Class-wise InfoNCE written out (the test oracle of L_p2t / L_v2t): per (dataset, class) present,
+    -log(sum_k e^{l_kq} / sum_k sum_{q' in C_d} e^{l_kq'}), averaged over the present pairs."""
+    import math
+
+    terms = []
+    for g, q in sorted({(g, q) for g, q in zip(groups, labels) if q >= 0}):
+        rows = [k for k in range(len(labels)) if labels[k] == q and groups[k] == g]
+        allowed = [c for c in range(masks.shape[1]) if masks[g, c]]
+        num = sum(math.exp(logits[k][q]) for k in rows)
+        den = sum(math.exp(logits[k][c]) for k in rows for c in allowed)
+        terms.append(-math.log(num / den))
+    return sum(terms) / len(terms)

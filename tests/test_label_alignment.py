@@ -8,6 +8,8 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import hand_infonce
+
 from m3net.data.label_spaces import PerDatasetLabelSpace, build_label_space
 from m3net.data.labels import UnifiedLabelSpace
 from m3net.data.prompts import PAPER_PROMPTS
@@ -19,16 +21,6 @@ from m3net.models.text_head import TextClassifierHead, build_head
 MASKS = torch.tensor([[True, True, True, False], [False, True, False, True]])
 
 
-def hand_infonce(logits: list[list[float]], labels: list[int], groups: list[int], masks: torch.Tensor) -> float:
-    """The formula written out: per (dataset, class) present, -log(sum_k e^{l_kq} / sum_k sum_{q' in C_d} e^{l_kq'})."""
-    terms = []
-    for g, q in sorted({(g, q) for g, q in zip(groups, labels) if q >= 0}):
-        rows = [k for k in range(len(labels)) if labels[k] == q and groups[k] == g]
-        allowed = [c for c in range(masks.shape[1]) if masks[g, c]]
-        num = sum(math.exp(logits[k][q]) for k in rows)
-        den = sum(math.exp(logits[k][c]) for k in rows for c in allowed)
-        terms.append(-math.log(num / den))
-    return sum(terms) / len(terms)
 
 
 RAW = [[2.0, -1.0, 0.5, 9.0],   # dataset 0, class 0

@@ -10,13 +10,13 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import zlib
 from collections import Counter
 
 import numpy as np
 import pytest
 import torch
+from conftest import hand_infonce
 
 from m3net.config import load_config
 from m3net.data.collate import PointBatch
@@ -121,16 +121,6 @@ def test_text_classifier_is_registered_over_the_per_dataset_label_space(fake_tex
     assert setup_u.class_masks.shape == (3, 30) and model_u.head.num_classes == 30
 
 
-def hand_p2t(logits, labels, domains, masks):
-    """Per (dataset, class) present: -log(sum_k e^{l_kq} / sum_k sum_{q' in C_d} e^{l_kq'}), averaged."""
-    terms = []
-    for d, q in sorted({(d, q) for d, q in zip(domains, labels) if q >= 0}):
-        rows = [k for k in range(len(labels)) if labels[k] == q and domains[k] == d]
-        allowed = [c for c in range(masks.shape[1]) if masks[d, c]]
-        num = sum(math.exp(logits[k][q]) for k in rows)
-        den = sum(math.exp(logits[k][c]) for k in rows for c in allowed)
-        terms.append(-math.log(num / den))
-    return sum(terms) / len(terms)
 
 
 def voxel_labels_by_hand(point_labels, point2voxel, num_voxels):
@@ -152,7 +142,7 @@ def test_p2t_term_is_the_hand_computed_loss_on_the_model_output(fake_text):
     total, parts = criterion(batch, out)
     logits = out.voxel_logits.detach().double().tolist()
     labels = voxel_labels_by_hand(batch.segment.tolist(), out.point2voxel.tolist(), out.voxel_logits.shape[0])
-    expected = hand_p2t(logits, labels, out.voxel_domain.tolist(), setup.class_masks)
+    expected = hand_infonce(logits, labels, out.voxel_domain.tolist(), setup.class_masks)
     assert float(parts["p2t"]) == pytest.approx(expected, rel=1e-5)
     assert float(total.detach()) == pytest.approx(float(parts["cross_entropy"] + parts["lovasz"]) + 0.5 * expected, rel=1e-5)
 
@@ -182,7 +172,7 @@ def test_p2t_negatives_stay_in_the_batch_datasets_and_absent_classes_add_nothing
     # ... but it adds no term of its own: the number of terms is the present classes (hand formula).
     out = model(batch)
     labels = voxel_labels_by_hand(batch.segment.tolist(), out.point2voxel.tolist(), out.voxel_logits.shape[0])
-    assert moved == pytest.approx(hand_p2t(out.voxel_logits.double().tolist(), labels, out.voxel_domain.tolist(),
+    assert moved == pytest.approx(hand_infonce(out.voxel_logits.double().tolist(), labels, out.voxel_domain.tolist(),
                                            setup.class_masks), rel=1e-5)
 
 
@@ -257,7 +247,7 @@ def test_v2t_and_i2p_terms_on_pairs_and_where_their_gradients_go(fake_text, fake
     assert torch.isinf(pixel_logits[~masks[pair_domain]]).all()
     _, parts = criterion(batch, out)
     # v2t by hand: pixels take their point's label and dataset.
-    expected_v2t = hand_p2t(pixel_logits.detach().double().tolist(), batch.segment[index].tolist(), pair_domain.tolist(),
+    expected_v2t = hand_infonce(pixel_logits.detach().double().tolist(), batch.segment[index].tolist(), pair_domain.tolist(),
                             setup.class_masks)
     assert float(parts["v2t"]) == pytest.approx(expected_v2t, rel=1e-5)
     # i2p by hand: 1 - cos over the pair's dataset classes, against the pair's voxel logits.

@@ -30,7 +30,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import environment, write_json  # noqa: E402
+from common import add_step_timing_args, environment, step_counts, write_json  # noqa: E402
 
 TINY = [
     "data.voxel_size={semantickitti: 0.3, nuscenes: 0.6, waymo: 0.3}",
@@ -60,8 +60,7 @@ def main() -> None:
     parser.add_argument("--device", default="auto", help="auto | cpu | cuda")
     parser.add_argument("--size", default="paper", choices=["paper", "tiny"])
     parser.add_argument("--batch-size", type=int, default=4)
-    parser.add_argument("--iters", type=int, default=None, help="timed iterations per preset (default 20 CUDA, 3 CPU)")
-    parser.add_argument("--warmup", type=int, default=None, help="untimed iterations per preset (default 5 CUDA, 1 CPU)")
+    add_step_timing_args(parser)
     parser.add_argument("--workers", type=int, default=2, help="DataLoader workers")
     parser.add_argument("--synthetic-root", default=None)
     parser.add_argument("--out", default=None, help="JSON results")
@@ -71,8 +70,7 @@ def main() -> None:
     from m3net.engine import Trainer, resolve_device
 
     device = resolve_device(args.device)
-    iters = args.iters or (20 if device.type == "cuda" else 3)
-    warmup = args.warmup if args.warmup is not None else (5 if device.type == "cuda" else 1)
+    iters, warmup = step_counts(args, device)
     workdir = Path(tempfile.mkdtemp(prefix="m3net-bench-fa-"))
     common = [
         f"experiment.device={device}", f"experiment.output_dir={workdir}", "experiment.tensorboard=false",

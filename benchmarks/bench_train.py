@@ -20,11 +20,15 @@ import json
 import platform
 import shutil
 import statistics
+import sys
 import tempfile
 import time
 from pathlib import Path
 
 import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import add_step_timing_args, step_counts  # noqa: E402
 
 
 def _sync(device: torch.device) -> None:
@@ -38,8 +42,7 @@ def main() -> None:
     parser.add_argument("--preset", default="m3net-data", help="config preset (default m3net-data: paper-size MinkUNet)")
     parser.add_argument("--device", default="auto", help="auto | cpu | cuda")
     parser.add_argument("--batch-size", type=int, default=4)
-    parser.add_argument("--iters", type=int, default=None, help="timed iterations (default 20 on CUDA, 3 on CPU)")
-    parser.add_argument("--warmup", type=int, default=None, help="untimed iterations (default 5 on CUDA, 1 on CPU)")
+    add_step_timing_args(parser)
     parser.add_argument("--synthetic-root", default=None, help="where the synthetic scans live / are generated")
     parser.add_argument("--out", default=None, help="write the results as JSON here")
     args = parser.parse_args()
@@ -48,8 +51,7 @@ def main() -> None:
     from m3net.engine import Trainer, resolve_device
 
     device = resolve_device(args.device)
-    iters = args.iters or (20 if device.type == "cuda" else 3)
-    warmup = args.warmup if args.warmup is not None else (5 if device.type == "cuda" else 1)
+    iters, warmup = step_counts(args, device)
     workdir = Path(tempfile.mkdtemp(prefix="m3net-bench-"))
     overrides = [
         f"experiment.device={device}",

@@ -99,3 +99,16 @@ def write_json(path: str | None, payload: dict) -> None:
     if path:
         Path(path).parent.mkdir(parents=True, exist_ok=True)
         Path(path).write_text(json.dumps(payload, indent=2))
+
+
+def add_step_timing_args(parser) -> None:
+    """``--iters`` / ``--warmup`` of the trainer-step benchmarks (defaults: 20 + 5 on CUDA, 3 + 1 on CPU)."""
+    parser.add_argument("--iters", type=int, default=None, help="timed iterations (default 20 on CUDA, 3 on CPU)")
+    parser.add_argument("--warmup", type=int, default=None, help="untimed iterations (default 5 on CUDA, 1 on CPU)")
+
+
+def step_counts(args, device: torch.device) -> tuple[int, int]:
+    """(timed, warm-up) iterations for ``device`` from the ``add_step_timing_args`` options."""
+    iters = args.iters or (20 if device.type == "cuda" else 3)
+    warmup = args.warmup if args.warmup is not None else (5 if device.type == "cuda" else 1)
+    return iters, warmup

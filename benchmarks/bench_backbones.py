@@ -65,13 +65,17 @@ def print_profile(step, device: torch.device, steps: int, title: str, rows: int 
     activities = [torch.profiler.ProfilerActivity.CPU]
     if device.type == "cuda":
         activities.append(torch.profiler.ProfilerActivity.CUDA)
-    with torch.profiler.profile(activities=activities) as prof:
+    # profile_memory: the memory table says which operators allocate what the peak is made of
+    with torch.profiler.profile(activities=activities, profile_memory=True) as prof:
         for _ in range(steps):
             step()
         sync(device)
-    key = "self_cuda_time_total" if device.type == "cuda" else "self_cpu_time_total"
-    print(f"\nprofile: {title}, {steps} steps, sorted by {key}", flush=True)
-    print(prof.key_averages().table(sort_by=key, row_limit=rows), flush=True)
+    averages = prof.key_averages()
+    keys = ["self_cuda_time_total", "cpu_time_total", "self_cuda_memory_usage"] if device.type == "cuda" else \
+        ["self_cpu_time_total", "self_cpu_memory_usage"]
+    for key in keys:  # device time, host time (launches and syncs show here), allocations
+        print(f"\nprofile: {title}, {steps} steps, sorted by {key}", flush=True)
+        print(averages.table(sort_by=key, row_limit=rows), flush=True)
 
 
 def bench_one(name: str, batch, device: torch.device, amp: bool, iters: int, warmup: int,

@@ -192,13 +192,26 @@ CASES: list[tuple[str, str, tuple[str, str]]] = [
     ("sparse_conv/dtype-mismatch", "conv(weight=weight.double())", ("ValueError", r"cast them to one dtype")),
     ("sparse_conv/int-features", "conv(feats=feats.long(), weight=weight.long())", ("ValueError", r"must be float32/float64")),
     ("sparse_conv/nan-features", "conv(feats=feats.clone().fill_(NAN))", ("result", "torch.isnan(out).all()")),
+    # The backward reads out_idx (gathering grad_out), in_ptr/in_pos (reducing into grad_feats) and
+    # in_idx (gathering feats for grad_weight); each error names the backward op, not the forward.
     ("_sparse_conv_backward/interior-ptr", "conv_backward(in_ptr=bad_ptr(kmap.in_ptr, 3, 10**9))",
-     ("ValueError", r"m3net._sparse_conv_backward|m3net.sparse_conv: `in_ptr/out_ptr` gives row")),
+     ("ValueError", r"^m3net\._sparse_conv_backward: `in_ptr/out_ptr` gives row 2 the entries")),
     ("_sparse_conv_backward/out_idx-too-large", "conv_backward(out_idx=kmap.out_idx.clone().fill_(5))",
-     ("ValueError", r"`in_idx/out_idx`\[0\] = 5 is outside \[-1, 5\)")),
-    ("_sparse_conv_backward/bad-grad-shape", "conv_backward(grad=torch.randn(5, 4))", ("ValueError", r"`grad_out` must be \[num_out, Cout=3\]")),
+     ("ValueError", r"^m3net\._sparse_conv_backward: `in_idx/out_idx`\[0\] = 5 is outside \[-1, 5\)")),
+    ("_sparse_conv_backward/in_idx-too-large", "conv_backward(in_idx=kmap.in_idx.clone().fill_(7))",
+     ("ValueError", r"^m3net\._sparse_conv_backward: `in_idx/out_idx`\[0\] = 7 is outside \[-1, 5\)")),
+    ("_sparse_conv_backward/in_pos-out-of-range", "conv_backward(in_pos=kmap.in_pos.clone().fill_(2**30))",
+     ("ValueError", r"^m3net\._sparse_conv_backward: `in_pos/out_pos`\[\d+\] = 1073741824 is outside")),
+    ("_sparse_conv_backward/bad-grad-shape", "conv_backward(grad=torch.randn(5, 4))",
+     ("ValueError", r"^m3net\._sparse_conv_backward: `grad_out` must be \[num_out, Cout=3\]")),
+    ("_sparse_conv_backward/scalar-grad", "conv_backward(grad=torch.tensor(1.0))",
+     ("ValueError", r"^m3net\._sparse_conv_backward: `grad_out` must have 2 dimensions, got shape \[\]")),
+    ("_sparse_conv_backward/grad-rows", "conv_backward(grad=torch.randn(4, 3))",
+     ("ValueError", r"^m3net\._sparse_conv_backward: an identity offset maps rows to themselves, so num_out \(4\)")),
+    ("_sparse_conv_backward/weight-rank", "conv_backward(weight=torch.randn(27, 2))",
+     ("ValueError", r"^m3net\._sparse_conv_backward: `weight` must have 3 dimensions")),
     ("_sparse_conv_backward/slot-kernel", "conv_backward(slot_kernel=kmap.slot_kernel.clone().fill_(-1))",
-     ("ValueError", r"`slot_kernel`\[0\] = -1 is outside")),
+     ("ValueError", r"^m3net\._sparse_conv_backward: `slot_kernel`\[0\] = -1 is outside")),
     # ---- project_points / sample_image_features / _sample_image_features_backward
     ("project_points/nan-points", "ops.project_points(torch.full((5, 3), NAN), mats, hw, 0.0)",
      ("result", "out[0].numel() == 0")),  # a NaN point is in no image
@@ -366,8 +379,8 @@ def test_hostile_input(case_id, statement, outcome, results):
     assert result["raised"] == kind, f"{case_id}: expected {kind}, got {result['raised']}: {result.get('message')}"
     assert re.search(expected, result["message"]), f"{case_id}: message {result['message']!r} does not match {expected!r}"
     op = case_id.split("/", 1)[0]
-    if kind == "ValueError":  # a clear message names the op it came from
-        assert f"m3net.{op}" in result["message"] or "m3net.sparse_conv" in result["message"], result["message"]
+    if kind == "ValueError":  # a clear message names the op it came from, not one that shares its kernels
+        assert result["message"].startswith(f"m3net.{op}: "), result["message"]
 
 
 def test_a_crashing_case_is_reported_as_a_signal():
@@ -390,11 +403,19 @@ CUDA_CASES = [
     ("sparse_conv", "conv(feats=feats.cuda(), weight=weight.cuda(), in_idx=kmap.in_idx.cuda().fill_(9), out_idx=kmap.out_idx.cuda(), "
      "in_ptr=kmap.in_ptr.cuda(), in_pos=kmap.in_pos.cuda(), out_ptr=bad_ptr(kmap.out_ptr, 1, 10**6).cuda(), "
      "out_pos=kmap.out_pos.cuda(), slot_kernel=kmap.slot_kernel.cuda())", r"m3net.sparse_conv: `(in_ptr|out_ptr|in_idx)`"),
+    ("_sparse_conv_backward", "conv_backward(grad=torch.randn(5, 3, device='cuda'), feats=feats.cuda(), weight=weight.cuda(), "
+     "in_idx=kmap.in_idx.cuda(), out_idx=kmap.out_idx.cuda().fill_(9), in_ptr=kmap.in_ptr.cuda(), in_pos=kmap.in_pos.cuda(), "
+     "out_ptr=kmap.out_ptr.cuda(), out_pos=kmap.out_pos.cuda(), slot_kernel=kmap.slot_kernel.cuda())",
+     r"^m3net\._sparse_conv_backward: `out_idx`\[0\] = 9 is outside \[-1, 5\)"),
     ("sample_image_features", "ops.sample_image_features(maps.cuda(), cam.cuda(), uv.cuda() * NAN, hw.cuda())",
      r"non-finite pixel coordinate"),
     ("serialize", "ops.serialize(coords.abs().cuda(), 'hilbert', 2)", r"m3net.serialize: coords row 4 = \(1, 5, 5, 5\)"),
 ]
 
+
+# The device-side assert's own text (printed by the CUDA runtime, not in the Python exception) of
+# the cases whose kernels serve more than one op: it must name the op that ran them.
+CUDA_DEVICE_MESSAGES = {"sparse_conv": r"m3net\.sparse_conv: in_", "_sparse_conv_backward": r"m3net\._sparse_conv_backward: in_"}
 
 # The child prints the exception's class hierarchy, so a subclass counts as its base: torch 2.11
 # raises a device-side assert as torch.AcceleratorError, a RuntimeError subclass.
@@ -433,3 +454,5 @@ def test_cuda_bad_indices_fail_cleanly(name, statement, message):
         assert proc.returncode == 0, f"M3NET_CHECK_INDICES={debug}: child died ({proc.returncode}): {proc.stderr[-2000:]}"
         last = proc.stdout.strip().splitlines()[-1]
         assert raised_as(last, expected_type, expected), f"M3NET_CHECK_INDICES={debug}: {proc.stdout[-2000:]}"
+        if debug == "0" and name in CUDA_DEVICE_MESSAGES:
+            assert re.search(CUDA_DEVICE_MESSAGES[name], proc.stdout + proc.stderr), proc.stderr[-2000:]

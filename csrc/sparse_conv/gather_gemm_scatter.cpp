@@ -63,9 +63,9 @@ at::Tensor grouped_weight_grad(const at::Tensor& a, const at::Tensor& b, const S
   return out;
 }
 
-at::Tensor gather(const RowKernels& kernels, const at::Tensor& src, const at::Tensor& idx) {
+at::Tensor gather(const RowKernels& kernels, const at::Tensor& src, const at::Tensor& idx, ConvOp op) {
   RECORD_FUNCTION("m3net::gather", std::vector<c10::IValue>());
-  return kernels.gather(src, idx);
+  return kernels.gather(src, idx, op);
 }
 
 // Sum the product rows into their target rows (+ the identity term `base`, may be undefined):
@@ -73,14 +73,14 @@ at::Tensor gather(const RowKernels& kernels, const at::Tensor& src, const at::Te
 // float-atomic scatter.
 at::Tensor combine(const RowKernels& kernels, const at::Tensor& products, const at::Tensor& target_idx,
                    const at::Tensor& ptr, const at::Tensor& pos, const at::Tensor& base, int64_t rows,
-                   int64_t channels, bool deterministic) {
+                   int64_t channels, bool deterministic, ConvOp op) {
   RECORD_FUNCTION("m3net::scatter", std::vector<c10::IValue>());
   if (deterministic || kernels.atomic_scatter_add == nullptr) {
-    return kernels.reduce(products, ptr, pos, base, rows);
+    return kernels.reduce(products, ptr, pos, base, rows, op);
   }
   const auto acc_dtype = accumulate_dtype(products.scalar_type());
   auto acc = base.defined() ? base.to(acc_dtype) : at::zeros({rows, channels}, products.options().dtype(acc_dtype));
-  kernels.atomic_scatter_add(products, target_idx, acc);
+  kernels.atomic_scatter_add(products, target_idx, acc, op);
   return acc.scalar_type() == products.scalar_type() ? acc : acc.to(products.scalar_type());
 }
 
@@ -98,7 +98,8 @@ at::Tensor identity_term(const at::Tensor& input, const at::Tensor& weight, int6
 at::Tensor sparse_conv_forward(const at::Tensor& feats_in, const at::Tensor& weight_in, const PairLists& pairs,
                                at::IntArrayRef group_slots, at::IntArrayRef group_rows, int64_t num_out,
                                int64_t identity_offset, bool deterministic, const RowKernels& kernels) {
-  constexpr const char* op = "m3net.sparse_conv";
+  constexpr ConvOp conv_op = ConvOp::kForward;
+  const char* op = conv_op_name(conv_op);
   const SlotLayout layout = check_slot_layout(group_slots, group_rows, op);
   check_sparse_conv_inputs(feats_in, weight_in, pairs, layout, num_out, identity_offset, op);
   const auto feats = feats_in.contiguous();
@@ -108,28 +109,31 @@ at::Tensor sparse_conv_forward(const at::Tensor& feats_in, const at::Tensor& wei
   if (layout.num_rows == 0 || out_channels == 0) {
     return base.defined() ? base : at::zeros({num_out, out_channels}, feats.options());
   }
-  const auto rows = gather(kernels, feats, pairs.in_idx);
+  const auto rows = gather(kernels, feats, pairs.in_idx, conv_op);
   const auto slot_weight = weight.index_select(0, pairs.slot_kernel);
   const auto products = grouped_bmm(rows, slot_weight, layout, GemmKind::kRowsTimesWeight);
   return combine(kernels, products, pairs.out_idx, pairs.out_ptr, pairs.out_pos, base, num_out, out_channels,
-                 deterministic);
+                 deterministic, conv_op);
 }
 
 std::tuple<at::Tensor, at::Tensor> sparse_conv_backward(
     const at::Tensor& grad_out_in, const at::Tensor& feats_in, const at::Tensor& weight_in, const PairLists& pairs,
     at::IntArrayRef group_slots, at::IntArrayRef group_rows, int64_t identity_offset, bool deterministic,
     std::array<bool, 2> output_mask, const RowKernels& kernels) {
-  constexpr const char* op = "m3net._sparse_conv_backward";
+  constexpr ConvOp conv_op = ConvOp::kBackward;
+  const char* op = conv_op_name(conv_op);
   const SlotLayout layout = check_slot_layout(group_slots, group_rows, op);
+  // grad_out's rank first: its row count is the num_out the other checks compare against.
+  check_dim(grad_out_in, 2, op, "grad_out");
   check_sparse_conv_inputs(feats_in, weight_in, pairs, layout, grad_out_in.size(0), identity_offset, op);
-  TORCH_CHECK_VALUE(grad_out_in.dim() == 2 && grad_out_in.size(1) == weight_in.size(2), op,
+  TORCH_CHECK_VALUE(grad_out_in.size(1) == weight_in.size(2), op,
                     ": `grad_out` must be [num_out, Cout=", weight_in.size(2), "], got ", grad_out_in.sizes());
   const auto feats = feats_in.contiguous();
   const auto weight = weight_in.contiguous();
   const auto grad_out = grad_out_in.to(feats.scalar_type()).contiguous();
   const int64_t num_in = feats.size(0), in_channels = feats.size(1);
   const bool has_pairs = layout.num_rows > 0 && in_channels > 0 && weight.size(2) > 0;
-  const auto gathered_grad = has_pairs ? gather(kernels, grad_out, pairs.out_idx) : at::Tensor();
+  const auto gathered_grad = has_pairs ? gather(kernels, grad_out, pairs.out_idx, conv_op) : at::Tensor();
 
   // Outputs not asked for come back as empty [0] tensors (a schema `Tensor` is never None).
   at::Tensor grad_feats = at::empty({0}, feats.options()), grad_weight = at::empty({0}, weight.options());
@@ -139,7 +143,7 @@ std::tuple<at::Tensor, at::Tensor> sparse_conv_backward(
       const auto slot_weight = weight.index_select(0, pairs.slot_kernel);
       const auto products = grouped_bmm(gathered_grad, slot_weight, layout, GemmKind::kRowsTimesWeightTransposed);
       grad_feats = combine(kernels, products, pairs.in_idx, pairs.in_ptr, pairs.in_pos, base, num_in, in_channels,
-                           deterministic);
+                           deterministic, conv_op);
     } else {
       grad_feats = base.defined() ? base : at::zeros({num_in, in_channels}, feats.options());
     }
@@ -147,7 +151,7 @@ std::tuple<at::Tensor, at::Tensor> sparse_conv_backward(
   if (output_mask[1]) {
     grad_weight = at::zeros_like(weight);
     if (has_pairs) {
-      const auto rows = gather(kernels, feats, pairs.in_idx);
+      const auto rows = gather(kernels, feats, pairs.in_idx, conv_op);
       grad_weight.index_copy_(0, pairs.slot_kernel, grouped_weight_grad(rows, gathered_grad, layout));
     }
     if (identity_offset >= 0) {
@@ -161,10 +165,8 @@ std::tuple<at::Tensor, at::Tensor> sparse_conv_backward(
 // ---- CPU row kernels ------------------------------------------------------------------------
 namespace {
 
-constexpr const char* kOp = "m3net.sparse_conv";
-
 // dst[r] = src[idx[r]], zeros where idx[r] == -1; every idx value is checked as it is read.
-at::Tensor gather_cpu(const at::Tensor& src, const at::Tensor& idx_in) {
+at::Tensor gather_cpu(const at::Tensor& src, const at::Tensor& idx_in, ConvOp op) {
   const auto idx = idx_in.contiguous();
   const int64_t q = idx.size(0), n = src.size(0);
   auto dst = at::empty({q, src.size(1)}, src.options());
@@ -180,7 +182,7 @@ at::Tensor gather_cpu(const at::Tensor& src, const at::Tensor& idx_in) {
       } else if (i == -1) {
         std::memset(d + r * row_bytes, 0, row_bytes);
       } else {
-        index_out_of_range(kOp, "in_idx/out_idx", r, i, -1, n);
+        index_out_of_range(conv_op_name(op), "in_idx/out_idx", r, i, -1, n);
       }
     }
   });
@@ -190,7 +192,7 @@ at::Tensor gather_cpu(const at::Tensor& src, const at::Tensor& idx_in) {
 // out[r] = base[r] + sum of src[pos[j]] over row r's pair rows; each row's CSR range and each pos
 // value is checked as it is read (a separate pass over them would cost as much as the kernel).
 at::Tensor reduce_cpu(const at::Tensor& src_in, const at::Tensor& ptr_in, const at::Tensor& pos_in,
-                      const at::Tensor& base_in, int64_t rows) {
+                      const at::Tensor& base_in, int64_t rows, ConvOp op) {
   const auto src = src_in.contiguous();
   const auto ptr = ptr_in.contiguous();
   const auto pos = pos_in.contiguous();
@@ -203,14 +205,14 @@ at::Tensor reduce_cpu(const at::Tensor& src_in, const at::Tensor& ptr_in, const 
     using acc_t = at::opmath_type<scalar_t>;
     const scalar_t* sp = src.const_data_ptr<scalar_t>();
     const scalar_t* bp = base.defined() ? base.const_data_ptr<scalar_t>() : nullptr;
-    scalar_t* op = out.data_ptr<scalar_t>();
+    scalar_t* dst = out.data_ptr<scalar_t>();
     // Each output row is summed by one thread in a fixed order: deterministic, race-free.
     at::parallel_for(0, rows, 256, [&](int64_t begin, int64_t end) {
       std::vector<acc_t> acc(channels);
       for (int64_t r = begin; r < end; ++r) {
         const int64_t first = pp[r], last = pp[r + 1];
         if (!(0 <= first && first <= last && last <= num_pos)) {
-          csr_row_out_of_range(kOp, "in_ptr/out_ptr", r, first, last, num_pos);
+          csr_row_out_of_range(conv_op_name(op), "in_ptr/out_ptr", r, first, last, num_pos);
         }
         if (bp != nullptr) {
           for (int64_t c = 0; c < channels; ++c) acc[c] = static_cast<acc_t>(bp[r * channels + c]);
@@ -219,11 +221,11 @@ at::Tensor reduce_cpu(const at::Tensor& src_in, const at::Tensor& ptr_in, const 
         }
         for (int64_t j = first; j < last; ++j) {
           const int64_t q = qp[j];
-          if (q < 0 || q >= num_src) index_out_of_range(kOp, "in_pos/out_pos", j, q, 0, num_src);
+          if (q < 0 || q >= num_src) index_out_of_range(conv_op_name(op), "in_pos/out_pos", j, q, 0, num_src);
           const scalar_t* row = sp + q * channels;
           for (int64_t c = 0; c < channels; ++c) acc[c] += static_cast<acc_t>(row[c]);
         }
-        for (int64_t c = 0; c < channels; ++c) op[r * channels + c] = static_cast<scalar_t>(acc[c]);
+        for (int64_t c = 0; c < channels; ++c) dst[r * channels + c] = static_cast<scalar_t>(acc[c]);
       }
     });
   });

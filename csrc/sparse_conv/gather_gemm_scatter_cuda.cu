@@ -19,6 +19,17 @@ namespace {
 using cuda::kThreads;
 constexpr int64_t kMaxBlocks = 65535 * 4;
 
+// M3NET_DEVICE_CHECK naming the op the kernel serves; the assert message must be a literal, so
+// each op has its own.
+#define M3NET_CONV_DEVICE_CHECK(op, cond, what)                                \
+  do {                                                                         \
+    if ((op) == ConvOp::kBackward) {                                           \
+      M3NET_DEVICE_CHECK(cond, M3NET_SPARSE_CONV_BACKWARD_OP ": " what);      \
+    } else {                                                                   \
+      M3NET_DEVICE_CHECK(cond, M3NET_SPARSE_CONV_OP ": " what);               \
+    }                                                                          \
+  } while (0)
+
 // Rows are processed by 2^lane_bits consecutive threads each (lanes = smallest power of two
 // covering a row's vectors, at most a warp), so short rows (32 fp16 channels = 4 x 16 bytes) still
 // keep every thread of a block busy.
@@ -38,14 +49,15 @@ RowTiling tile_rows(int64_t rows, int64_t items_per_row) {
 // dst[r] = src[idx[r]] (or zeros for idx[r] < 0), moved as V-sized words.
 template <typename V>
 __global__ void gather_rows_kernel(const V* __restrict__ src, const int32_t* __restrict__ idx, V* __restrict__ dst,
-                                   int64_t rows, int64_t words_per_row, int lane_bits, int64_t num_src) {
+                                   int64_t rows, int64_t words_per_row, int lane_bits, int64_t num_src,
+                                   ConvOp op) {
   const int64_t lanes = int64_t(1) << lane_bits;
   const int64_t lane = threadIdx.x & (lanes - 1);
   const int64_t rows_per_block = blockDim.x >> lane_bits;
   for (int64_t r = blockIdx.x * rows_per_block + (threadIdx.x >> lane_bits); r < rows;
        r += static_cast<int64_t>(gridDim.x) * rows_per_block) {
     const int32_t s = idx[r];
-    M3NET_DEVICE_CHECK(s >= -1 && s < num_src, "m3net.sparse_conv: in_idx/out_idx value outside [-1, rows)");
+    M3NET_CONV_DEVICE_CHECK(op, s >= -1 && s < num_src, "in_idx/out_idx value outside [-1, rows)");
     V* d = dst + r * words_per_row;
     if (s >= 0) {
       const V* sp = src + static_cast<int64_t>(s) * words_per_row;
@@ -57,19 +69,19 @@ __global__ void gather_rows_kernel(const V* __restrict__ src, const int32_t* __r
 }
 
 template <typename V>
-void launch_gather(const at::Tensor& src, const at::Tensor& idx, at::Tensor& dst, int64_t row_bytes) {
+void launch_gather(const at::Tensor& src, const at::Tensor& idx, at::Tensor& dst, int64_t row_bytes, ConvOp op) {
   const int64_t words = row_bytes / static_cast<int64_t>(sizeof(V));
   const auto tiling = tile_rows(idx.size(0), words);
   cuda::launch(gather_rows_kernel<V>, static_cast<unsigned>(tiling.blocks), static_cast<const V*>(src.const_data_ptr()),
                idx.const_data_ptr<int32_t>(), static_cast<V*>(dst.data_ptr()), idx.size(0), words, tiling.lane_bits,
-               src.size(0));
+               src.size(0), op);
 }
 
 bool aligned_to(const void* p, int64_t row_bytes, int64_t bytes) {
   return reinterpret_cast<uintptr_t>(p) % bytes == 0 && row_bytes % bytes == 0;
 }
 
-at::Tensor gather_cuda(const at::Tensor& src, const at::Tensor& idx_in) {
+at::Tensor gather_cuda(const at::Tensor& src, const at::Tensor& idx_in, ConvOp op) {
   const c10::cuda::CUDAGuard device_guard(src.device());
   const auto idx = idx_in.contiguous();
   auto dst = at::empty({idx.size(0), src.size(1)}, src.options());
@@ -79,15 +91,15 @@ at::Tensor gather_cuda(const at::Tensor& src, const at::Tensor& idx_in) {
   const void* s = src.const_data_ptr();
   const void* d = dst.const_data_ptr();
   if (aligned_to(s, row_bytes, 16) && aligned_to(d, row_bytes, 16)) {
-    launch_gather<uint4>(src, idx, dst, row_bytes);
+    launch_gather<uint4>(src, idx, dst, row_bytes, op);
   } else if (aligned_to(s, row_bytes, 8) && aligned_to(d, row_bytes, 8)) {
-    launch_gather<uint2>(src, idx, dst, row_bytes);
+    launch_gather<uint2>(src, idx, dst, row_bytes, op);
   } else if (aligned_to(s, row_bytes, 4) && aligned_to(d, row_bytes, 4)) {
-    launch_gather<uint32_t>(src, idx, dst, row_bytes);
+    launch_gather<uint32_t>(src, idx, dst, row_bytes, op);
   } else if (aligned_to(s, row_bytes, 2) && aligned_to(d, row_bytes, 2)) {
-    launch_gather<uint16_t>(src, idx, dst, row_bytes);
+    launch_gather<uint16_t>(src, idx, dst, row_bytes, op);
   } else {
-    launch_gather<uint8_t>(src, idx, dst, row_bytes);
+    launch_gather<uint8_t>(src, idx, dst, row_bytes, op);
   }
   return dst;
 }
@@ -104,7 +116,7 @@ template <typename scalar_t, typename acc_t, int kVec>
 __global__ void reduce_rows_kernel(const scalar_t* __restrict__ src, const int64_t* __restrict__ ptr,
                                    const int32_t* __restrict__ pos, const scalar_t* __restrict__ base,
                                    scalar_t* __restrict__ out, int64_t rows, int64_t words, int lane_bits,
-                                   int64_t num_src, int64_t num_pos) {
+                                   int64_t num_src, int64_t num_pos, ConvOp op) {
   using P = Pack<scalar_t, kVec>;
   const int64_t lanes = int64_t(1) << lane_bits;
   const int64_t lane = threadIdx.x & (lanes - 1);
@@ -115,8 +127,8 @@ __global__ void reduce_rows_kernel(const scalar_t* __restrict__ src, const int64
   for (int64_t r = blockIdx.x * rows_per_block + (threadIdx.x >> lane_bits); r < rows;
        r += static_cast<int64_t>(gridDim.x) * rows_per_block) {
     const int64_t begin = ptr[r], end = ptr[r + 1];
-    M3NET_DEVICE_CHECK(0 <= begin && begin <= end && end <= num_pos,
-                       "m3net.sparse_conv: in_ptr/out_ptr row range outside the listed pairs");
+    M3NET_CONV_DEVICE_CHECK(op, 0 <= begin && begin <= end && end <= num_pos,
+                            "in_ptr/out_ptr row range outside the listed pairs");
     for (int64_t w = lane; w < words; w += lanes) {
       acc_t acc[kVec];
       if (base != nullptr) {
@@ -129,7 +141,7 @@ __global__ void reduce_rows_kernel(const scalar_t* __restrict__ src, const int64
       }
       for (int64_t j = begin; j < end; ++j) {
         const int32_t q = pos[j];
-        M3NET_DEVICE_CHECK(q >= 0 && q < num_src, "m3net.sparse_conv: in_pos/out_pos value outside the pair rows");
+        M3NET_CONV_DEVICE_CHECK(op, q >= 0 && q < num_src, "in_pos/out_pos value outside the pair rows");
         const P x = src_w[static_cast<int64_t>(q) * words + w];
 #pragma unroll
         for (int i = 0; i < kVec; ++i) acc[i] += static_cast<acc_t>(x.v[i]);
@@ -144,18 +156,18 @@ __global__ void reduce_rows_kernel(const scalar_t* __restrict__ src, const int64
 
 template <typename scalar_t, int kVec>
 void launch_reduce(const at::Tensor& src, const at::Tensor& ptr, const at::Tensor& pos, const at::Tensor& base,
-                   at::Tensor& out, int64_t rows) {
+                   at::Tensor& out, int64_t rows, ConvOp op) {
   using acc_t = at::opmath_type<scalar_t>;
   const int64_t words = src.size(1) / kVec;
   const auto tiling = tile_rows(rows, words);
   cuda::launch(reduce_rows_kernel<scalar_t, acc_t, kVec>, static_cast<unsigned>(tiling.blocks),
                src.const_data_ptr<scalar_t>(), ptr.const_data_ptr<int64_t>(), pos.const_data_ptr<int32_t>(),
                base.defined() ? base.const_data_ptr<scalar_t>() : nullptr, out.data_ptr<scalar_t>(), rows, words,
-               tiling.lane_bits, src.size(0), pos.size(0));
+               tiling.lane_bits, src.size(0), pos.size(0), op);
 }
 
 at::Tensor reduce_cuda(const at::Tensor& src_in, const at::Tensor& ptr_in, const at::Tensor& pos_in,
-                       const at::Tensor& base_in, int64_t rows) {
+                       const at::Tensor& base_in, int64_t rows, ConvOp op) {
   const c10::cuda::CUDAGuard device_guard(src_in.device());
   const auto src = src_in.contiguous();
   const auto ptr = ptr_in.contiguous();
@@ -177,13 +189,13 @@ at::Tensor reduce_cuda(const at::Tensor& src_in, const at::Tensor& ptr_in, const
       return true;
     };
     if (fits(8)) {
-      launch_reduce<scalar_t, 8>(src, ptr, pos, base, out, rows);
+      launch_reduce<scalar_t, 8>(src, ptr, pos, base, out, rows, op);
     } else if (fits(4)) {
-      launch_reduce<scalar_t, 4>(src, ptr, pos, base, out, rows);
+      launch_reduce<scalar_t, 4>(src, ptr, pos, base, out, rows, op);
     } else if (fits(2)) {
-      launch_reduce<scalar_t, 2>(src, ptr, pos, base, out, rows);
+      launch_reduce<scalar_t, 2>(src, ptr, pos, base, out, rows, op);
     } else {
-      launch_reduce<scalar_t, 1>(src, ptr, pos, base, out, rows);
+      launch_reduce<scalar_t, 1>(src, ptr, pos, base, out, rows, op);
     }
   });
   return out;
@@ -193,14 +205,14 @@ at::Tensor reduce_cuda(const at::Tensor& src_in, const at::Tensor& ptr_in, const
 template <typename scalar_t, typename acc_t>
 __global__ void atomic_scatter_add_kernel(const scalar_t* __restrict__ src, const int32_t* __restrict__ idx,
                                           acc_t* __restrict__ acc, int64_t rows, int64_t channels, int lane_bits,
-                                          int64_t num_acc) {
+                                          int64_t num_acc, ConvOp op) {
   const int64_t lanes = int64_t(1) << lane_bits;
   const int64_t lane = threadIdx.x & (lanes - 1);
   const int64_t rows_per_block = blockDim.x >> lane_bits;
   for (int64_t r = blockIdx.x * rows_per_block + (threadIdx.x >> lane_bits); r < rows;
        r += static_cast<int64_t>(gridDim.x) * rows_per_block) {
     const int32_t o = idx[r];
-    M3NET_DEVICE_CHECK(o >= -1 && o < num_acc, "m3net.sparse_conv: in_idx/out_idx value outside [-1, rows)");
+    M3NET_CONV_DEVICE_CHECK(op, o >= -1 && o < num_acc, "in_idx/out_idx value outside [-1, rows)");
     if (o < 0) continue;
     const scalar_t* s = src + r * channels;
     acc_t* a = acc + static_cast<int64_t>(o) * channels;
@@ -208,7 +220,7 @@ __global__ void atomic_scatter_add_kernel(const scalar_t* __restrict__ src, cons
   }
 }
 
-void atomic_scatter_add_cuda(const at::Tensor& src_in, const at::Tensor& idx_in, at::Tensor& acc) {
+void atomic_scatter_add_cuda(const at::Tensor& src_in, const at::Tensor& idx_in, at::Tensor& acc, ConvOp op) {
   const c10::cuda::CUDAGuard device_guard(src_in.device());
   const int64_t rows = src_in.size(0), channels = src_in.size(1);
   if (rows == 0 || channels == 0) return;
@@ -221,7 +233,7 @@ void atomic_scatter_add_cuda(const at::Tensor& src_in, const at::Tensor& idx_in,
     TORCH_INTERNAL_ASSERT(acc.scalar_type() == c10::CppTypeToScalarType<acc_t>::value);
     cuda::launch(atomic_scatter_add_kernel<scalar_t, acc_t>, static_cast<unsigned>(tiling.blocks),
                  src.const_data_ptr<scalar_t>(), idx.const_data_ptr<int32_t>(), acc.data_ptr<acc_t>(), rows, channels,
-                 tiling.lane_bits, acc.size(0));
+                 tiling.lane_bits, acc.size(0), op);
   });
 }
 

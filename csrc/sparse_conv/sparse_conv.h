@@ -33,18 +33,31 @@
 
 namespace m3net {
 
-// The backend primitives of the gather -> GEMM -> reduce pipeline.
+// The two ops that run the pipeline. Both share the row kernels, so each kernel call says which
+// op it serves and the kernels' fused index checks name that op. The names are macros because a
+// CUDA device-side assert message must be a string literal.
+#define M3NET_SPARSE_CONV_OP "m3net.sparse_conv"
+#define M3NET_SPARSE_CONV_BACKWARD_OP "m3net._sparse_conv_backward"
+
+enum class ConvOp : int32_t { kForward, kBackward };
+
+inline const char* conv_op_name(ConvOp op) {
+  return op == ConvOp::kBackward ? M3NET_SPARSE_CONV_BACKWARD_OP : M3NET_SPARSE_CONV_OP;
+}
+
+// The backend primitives of the gather -> GEMM -> reduce pipeline. `op` is the op served, named by
+// the kernels' index checks.
 struct RowKernels {
   // dst[q] = src[idx[q]] for idx[q] >= 0, zeros for idx[q] == -1. src [N, C] contiguous,
   // idx int32 [Q]; returns [Q, C] of src's dtype.
-  at::Tensor (*gather)(const at::Tensor& src, const at::Tensor& idx);
+  at::Tensor (*gather)(const at::Tensor& src, const at::Tensor& idx, ConvOp op);
   // out[r] = base[r] + sum_{j in [ptr[r], ptr[r+1])} src[pos[j]] (accumulated in opmath type),
   // r in [0, rows); base may be undefined (zeros). src [Q, C]; returns [rows, C] of src's dtype.
   at::Tensor (*reduce)(const at::Tensor& src, const at::Tensor& ptr, const at::Tensor& pos,
-                       const at::Tensor& base, int64_t rows);
+                       const at::Tensor& base, int64_t rows, ConvOp op);
   // acc[idx[q]] += src[q] for every q with idx[q] >= 0, with atomics (acc: opmath dtype).
   // nullptr where the backend has no atomic path (then `reduce` is always used).
-  void (*atomic_scatter_add)(const at::Tensor& src, const at::Tensor& idx, at::Tensor& acc);
+  void (*atomic_scatter_add)(const at::Tensor& src, const at::Tensor& idx, at::Tensor& acc, ConvOp op);
 };
 
 // Offset k of a cubic kernel enumerates (dx, dy, dz) in [0, kernel_size)^3 with dz fastest, the

@@ -494,6 +494,30 @@ def test_grid_pool_names_the_bad_argument(positions, batch, match):
         ops.grid_pool(positions(), batch(), 0.5)
 
 
+@pytest.mark.parametrize("grid_size", [0.0, -1.0, float("nan"), float("inf"), "0.5", None, True])
+def test_grid_pool_refuses_a_grid_size_that_is_not_a_positive_number(grid_size):
+    from m3net import ops
+
+    with pytest.raises(ValueError, match=r"^grid_pool: grid_size must be a positive finite number, got "):
+        ops.grid_pool(torch.rand(4, 3), torch.zeros(4, dtype=torch.long), grid_size)
+
+
+def test_grid_pool_names_its_own_bad_points():
+    """A NaN point is named by its own index (the per-sample minimum it poisons would otherwise blame
+    another point), and a span too wide for the cell grid names grid_pool and the grid size."""
+    from m3net import ops
+
+    positions = torch.tensor([[0.0, 0.0, 0.0], [float("nan"), 0.0, 0.0], [1.0, 1.0, 1.0], [2.0, 2.0, 2.0]])
+    batch = torch.zeros(4, dtype=torch.long)
+    with pytest.raises(ValueError, match=r"^grid_pool: point 1 has a non-finite coordinate"):
+        ops.grid_pool(positions, batch, 0.5)
+    positions[1, 0] = 1e30
+    with pytest.raises(ValueError, match=r"^grid_pool: the points of a sample span more cells of 0.5"):
+        ops.grid_pool(positions, batch, 0.5)
+    positions[1] = positions[2]  # the outlier moved into point 2's cell: the scan pools
+    assert ops.grid_pool(positions, batch, 0.5).cluster.tolist() == [0, 1, 1, 2]
+
+
 def test_resuming_from_a_checkpoint_without_training_state_is_one_error(tiny_run, tmp_path, capsys):
     from m3net.cli.train import main
     from m3net.engine.checkpoint import load_checkpoint, save_checkpoint

@@ -238,7 +238,7 @@ def test_grid_pool_matches_reference(device):
 
 
 def test_grid_pool_bad_grid_size():
-    with pytest.raises(ValueError, match="grid_size must be positive"):
+    with pytest.raises(ValueError, match="grid_size must be a positive finite number"):
         ops.grid_pool(torch.rand(4, 3), torch.zeros(4, dtype=torch.long), 0.0)
 
 

@@ -15,6 +15,7 @@ Conventions (identical on CPU and CUDA):
 """
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import torch
@@ -122,8 +123,8 @@ def grid_pool(positions: Tensor, batch: Tensor, grid_size: float) -> GridPooling
     ``pool_to_voxels(feats, cluster, num_cells, "max")`` and bring them back with
     ``unpool_to_points(cell_feats, cluster)``.
     """
-    if not grid_size > 0:
-        raise ValueError(f"grid_pool: grid_size must be positive, got {grid_size}")
+    if isinstance(grid_size, bool) or not isinstance(grid_size, (int, float)) or not 0 < grid_size < math.inf:
+        raise ValueError(f"grid_pool: grid_size must be a positive finite number, got {grid_size!r}")
     if positions.dim() != 2 or positions.shape[1] < 3 or not positions.is_floating_point():
         raise ValueError(f"grid_pool: positions must be a float [N, >=3] tensor, got {positions.dtype} {tuple(positions.shape)}")
     if batch.dtype != torch.long or batch.shape != (positions.shape[0],) or batch.device != positions.device:
@@ -132,13 +133,24 @@ def grid_pool(positions: Tensor, batch: Tensor, grid_size: float) -> GridPooling
     if positions.shape[0] == 0:
         empty = batch.new_empty((0,))
         return GridPooling(empty, positions.new_empty((0, 3)), empty, empty)
-    low, high = (int(v) for v in torch.stack(torch.aminmax(batch)).tolist())  # one device sync
+    xyz = positions[:, :3].detach()
+    # Checked here, not left to voxelize: a NaN poisons its sample's minimum corner, so voxelize
+    # would blame another point of the sample.
+    nonfinite = ~torch.isfinite(xyz).all(dim=1)
+    first_nonfinite = torch.where(nonfinite.any(), nonfinite.int().argmax(), -1)
+    low, high, bad = (int(v) for v in torch.stack([*torch.aminmax(batch), first_nonfinite]).tolist())  # one sync
     if low < 0 or high > 32767:
         raise ValueError(f"grid_pool: batch indices must be in [0, 32767], got {low}..{high}")
+    if bad >= 0:
+        raise ValueError(f"grid_pool: point {bad} has a non-finite coordinate {tuple(xyz[bad].tolist())}; "
+                         "drop NaN/inf points first")
     num_samples = high + 1
-    xyz = positions[:, :3].detach()
     start = torch.full((num_samples, 3), float("inf"), dtype=xyz.dtype, device=xyz.device)
     start = start.scatter_reduce(0, batch.view(-1, 1).expand(-1, 3), xyz, "amin")
-    coords, cluster, counts = voxelize(xyz - start[batch], batch, grid_size)
+    try:
+        coords, cluster, counts = voxelize(xyz - start[batch], batch, grid_size)
+    except ValueError as exc:  # the only one left: a point past the cell index range
+        raise ValueError(f"grid_pool: the points of a sample span more cells of {grid_size} than the cell grid "
+                         f"holds (65536 per axis); use a larger grid_size ({exc})") from None
     pooled = segment_reduce(positions[:, :3], cluster, int(coords.shape[0]), "mean")
     return GridPooling(cluster, pooled, coords[:, 0].long(), counts)

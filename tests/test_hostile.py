@@ -369,6 +369,30 @@ def test_points_beyond_the_voxel_grid_are_labelled_and_counted(run, tiny_run, tm
     assert "lie outside the training clip box" in out
 
 
+def test_evaluating_a_scan_with_points_beyond_the_voxel_grid_scores_them(run, tiny_run, tmp_path, capsys):
+    """m3net-eval reads scans through the dataset pipeline, not prediction's: far points there are
+    clamped onto the grid too, and scored (labelled road, they add to the scored points)."""
+    from m3net.cli.evaluate import main
+
+    root = _copy_root(run, "semantickitti", tmp_path / "kitti")
+
+    def scored_points() -> int:
+        assert main([str(tiny_run), f"data.roots.semantickitti={root}", "--datasets", "semantickitti",
+                     "--out", str(tmp_path / "eval"), "--json", str(tmp_path / "scores.json"), "--no-confusion",
+                     "--no-progress"]) == 0
+        return json.loads((tmp_path / "scores.json").read_text())["datasets"]["semantickitti"]["num_points"]
+
+    before = scored_points()
+    far = np.array([[1e30, 0, 0, 0.5], [0, -2e4, 1, 0.5], [3e4, 3e4, -3e4, 0.1]], np.float32)
+    for scan in root.glob("sequences/*/velodyne/*.bin"):
+        label = scan.parent.parent / "labels" / (scan.stem + ".label")
+        if label.exists():
+            np.concatenate([np.fromfile(scan, dtype=np.float32).reshape(-1, 4), far]).tofile(scan)
+            np.concatenate([np.fromfile(label, dtype=np.uint32), np.full(3, 40, np.uint32)]).tofile(label)  # road
+    added = scored_points() - before
+    assert added > 0 and added % len(far) == 0, added
+
+
 # ------------------------------------------------------------------ 15. operating-system errors
 def test_unwritable_outputs_are_one_line_naming_the_path(run, tiny_run, tmp_path, capsys):
     from m3net.cli import predict, synth, view

@@ -130,17 +130,18 @@ def test_run_folder_files_are_never_written_through_links(tmp_path):
     assert (run_dir / "metrics.jsonl").read_text() == "{}\n{}\n"
 
 
-def test_training_into_a_folder_with_a_planted_link_is_one_error(tiny_overrides, tmp_path, capsys):
+@pytest.mark.parametrize("planted", ["train.log", "metrics.jsonl", "run.lock"])
+def test_training_into_a_folder_with_a_planted_link_is_one_error(tiny_overrides, tmp_path, capsys, planted):
     from m3net.cli.train import main
 
     victim = tmp_path / "victim.txt"
     victim.write_text("precious\n")
     run_dir = tmp_path / "run"
     run_dir.mkdir()
-    (run_dir / "train.log").symlink_to(victim)
+    (run_dir / planted).symlink_to(victim)
     line = _error_line(capsys, lambda: main(["--run-dir", str(run_dir), *tiny_overrides,
                                              "model.backbone.name=point_mlp", "model.backbone.channels=[16, 16]"]))
-    assert "train.log" in line and "symbolic link" in line
+    assert planted in line and "symbolic link" in line
     assert victim.read_text() == "precious\n"
 
 

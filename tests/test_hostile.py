@@ -409,6 +409,44 @@ def test_unwritable_outputs_are_one_line_naming_the_path(run, tiny_run, tmp_path
         assert str(blocker) in line and ("Not a directory" in line or "File exists" in line), line
 
 
+@pytest.mark.parametrize("prog", ["train", "evaluate", "corrupt", "cache_features", "viz"])
+def test_every_other_command_writing_under_a_file_is_one_line_naming_the_path(run, tiny_run, tiny_overrides, tmp_path,
+                                                                             capsys, prog):
+    """The commands the test above does not drive, each with a valid job whose output folder lies
+    under a plain file (what a read-only folder is to root, who may write anywhere else)."""
+    import importlib
+
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a folder\n")
+    kitti = str(run.setup.reader("semantickitti", "val").root)
+    nuscenes = str(run.setup.reader("nuscenes", "val").root)
+    point_mlp = ["model.backbone.name=point_mlp", "model.backbone.channels=[16, 16]"]
+    argv = {
+        "train": ["--run-dir", str(blocker / "run"), *tiny_overrides, *point_mlp],
+        "evaluate": [str(tiny_run), "--datasets", "semantickitti", "--out", str(blocker / "eval"), "--no-progress"],
+        "corrupt": ["semantickitti", kitti, str(blocker / "c"), "--max-scans", "1", "--corruptions", "fog",
+                    "--severities", "light", "--quiet"],
+        "cache_features": ["images", "data.datasets=[nuscenes]", f"data.roots.nuscenes={nuscenes}",
+                           "model.image_encoder.input_hw=[64, 112]", "--splits", "train", "--out", str(blocker / "cache"),
+                           "--quiet", "--limit", "1"],
+        "viz": ["pca", "--config", "quickstart", *tiny_overrides, "--out", str(blocker / "f.png"), "--batches", "1",
+                "--max-per-dataset", "20"],
+    }[prog]
+    main = importlib.import_module(f"m3net.cli.{prog}").main
+    line = _error_line(capsys, lambda: main(argv))
+    assert str(blocker) in line and ("Not a directory" in line or "File exists" in line), line
+
+
+def test_a_permission_error_says_the_folder_is_not_writable(tmp_path):
+    import errno
+
+    from m3net.cli._errors import describe_os_error
+
+    for code in (errno.EACCES, errno.EROFS):
+        line = describe_os_error(OSError(code, os.strerror(code), str(tmp_path / "out")))
+        assert line.startswith(f"{tmp_path / 'out'}: {os.strerror(code)}") and "not writable" in line, line
+
+
 def test_a_checkpoint_write_that_fails_says_the_disk_is_full(tmp_path, monkeypatch):
     import errno
     import shutil as shutil_module

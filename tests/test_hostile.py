@@ -500,8 +500,8 @@ def test_a_yaml_alias_bomb_or_a_self_referencing_alias_is_refused_at_once(tmp_pa
 
 
 # ------------------------------------------------------------------ 19. the HTML viewer's page
-def test_viewer_pages_for_odd_scan_names_are_valid_and_written_whole(tmp_path, capsys):
-    from m3net.cli import view
+def test_viewer_pages_for_odd_scan_names_are_valid_and_written_whole(run, tiny_run, tmp_path, capsys):
+    from m3net.cli import predict, view
     from m3net.viz import write_scan_html
 
     points = np.random.default_rng(0).normal(size=(50, 3))
@@ -519,6 +519,13 @@ def test_viewer_pages_for_odd_scan_names_are_valid_and_written_whole(tmp_path, c
     np.concatenate([points, np.zeros((50, 1))], axis=1).astype(np.float32).tofile(scan)
     assert view.main([str(scan), "--dataset", "semantickitti", "--out", str(tmp_path / "v.html")]) == 0
     assert (tmp_path / "v.html").stat().st_size > 1000 and not list(tmp_path.glob(".*tmp"))
+    # m3net-predict --html on such a scan (a real one of the tiny run, renamed)
+    shutil.copy(run.setup.reader("semantickitti", "val")[0].source, scan)
+    assert predict.main([str(tiny_run), str(scan), "--dataset", "semantickitti", "--out", str(tmp_path / "pred"),
+                         "--html", "--no-png", "--no-progress"]) == 0
+    pages = list((tmp_path / "pred").glob("*_view.html"))
+    assert len(pages) == 1 and os.fsencode(pages[0].name).startswith(b"\xff000000")
+    assert "\\udcff000000.bin" in pages[0].read_text(encoding="utf-8").split("</title>", 1)[0]
 
 
 # ------------------------------------------------------------------------- 20. atomic writes

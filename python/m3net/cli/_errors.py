@@ -64,6 +64,13 @@ def cli_errors(prog: str) -> Iterator[None]:
     from m3net.engine.run_dir import RunDirError
     from m3net._safe_io import UnsafePathError
 
+    # A POSIX file name is bytes and need not be UTF-8 (Python holds it with surrogates): printed to
+    # a strict UTF-8 stdout, such a name would raise UnicodeEncodeError after the work is done.
+    # Escaped instead, as Python's stderr always does.
+    stdout = sys.stdout
+    strict = getattr(stdout, "errors", None) == "strict" and hasattr(stdout, "reconfigure")
+    if strict:
+        stdout.reconfigure(errors="backslashreplace")
     try:
         yield
     except (ConfigError, CheckpointError, DatasetRootError, DataFormatError, RunDirError, FileNotFoundError,
@@ -78,6 +85,9 @@ def cli_errors(prog: str) -> Iterator[None]:
             print(f"{prog}: error: {exc}", file=sys.stderr)
             raise SystemExit(2) from None
         raise
+    finally:
+        if strict:
+            stdout.reconfigure(errors="strict")
 
 
 def describe_os_error(exc: OSError) -> str:

@@ -572,6 +572,15 @@ def test_grid_pool_refuses_a_grid_size_that_is_not_a_positive_number(grid_size):
         ops.grid_pool(torch.rand(4, 3), torch.zeros(4, dtype=torch.long), grid_size)
 
 
+
+def test_grid_pool_takes_any_real_grid_size():
+    from m3net import ops
+
+    positions, batch = torch.rand(30, 3) * 4, torch.zeros(30, dtype=torch.long)
+    cells = [ops.grid_pool(positions, batch, size).cluster for size in (1, 1.0, np.float32(1.0), np.int64(1))]
+    assert all(torch.equal(c, cells[0]) for c in cells[1:])
+
+
 def test_grid_pool_names_its_own_bad_points():
     """A NaN point is named by its own index (the per-sample minimum it poisons would otherwise blame
     another point), and a span too wide for the cell grid names grid_pool and the grid size."""

@@ -16,6 +16,7 @@ Conventions (identical on CPU and CUDA):
 from __future__ import annotations
 
 import math
+import numbers
 from typing import NamedTuple
 
 import torch
@@ -123,8 +124,9 @@ def grid_pool(positions: Tensor, batch: Tensor, grid_size: float) -> GridPooling
     ``pool_to_voxels(feats, cluster, num_cells, "max")`` and bring them back with
     ``unpool_to_points(cell_feats, cluster)``.
     """
-    if isinstance(grid_size, bool) or not isinstance(grid_size, (int, float)) or not 0 < grid_size < math.inf:
+    if isinstance(grid_size, bool) or not isinstance(grid_size, numbers.Real) or not 0 < grid_size < math.inf:
         raise ValueError(f"grid_pool: grid_size must be a positive finite number, got {grid_size!r}")
+    grid_size = float(grid_size)
     if positions.dim() != 2 or positions.shape[1] < 3 or not positions.is_floating_point():
         raise ValueError(f"grid_pool: positions must be a float [N, >=3] tensor, got {positions.dtype} {tuple(positions.shape)}")
     if batch.dtype != torch.long or batch.shape != (positions.shape[0],) or batch.device != positions.device:

@@ -130,17 +130,18 @@ def test_run_folder_files_are_never_written_through_links(tmp_path):
     assert (run_dir / "metrics.jsonl").read_text() == "{}\n{}\n"
 
 
-def test_training_into_a_folder_with_a_planted_link_is_one_error(tiny_overrides, tmp_path, capsys):
+@pytest.mark.parametrize("planted", ["train.log", "metrics.jsonl", "run.lock"])
+def test_training_into_a_folder_with_a_planted_link_is_one_error(tiny_overrides, tmp_path, capsys, planted):
     from m3net.cli.train import main
 
     victim = tmp_path / "victim.txt"
     victim.write_text("precious\n")
     run_dir = tmp_path / "run"
     run_dir.mkdir()
-    (run_dir / "train.log").symlink_to(victim)
+    (run_dir / planted).symlink_to(victim)
     line = _error_line(capsys, lambda: main(["--run-dir", str(run_dir), *tiny_overrides,
                                              "model.backbone.name=point_mlp", "model.backbone.channels=[16, 16]"]))
-    assert "train.log" in line and "symbolic link" in line
+    assert planted in line and "symbolic link" in line
     assert victim.read_text() == "precious\n"
 
 
@@ -369,6 +370,30 @@ def test_points_beyond_the_voxel_grid_are_labelled_and_counted(run, tiny_run, tm
     assert "lie outside the training clip box" in out
 
 
+def test_evaluating_a_scan_with_points_beyond_the_voxel_grid_scores_them(run, tiny_run, tmp_path, capsys):
+    """m3net-eval reads scans through the dataset pipeline, not prediction's: far points there are
+    clamped onto the grid too, and scored (labelled road, they add to the scored points)."""
+    from m3net.cli.evaluate import main
+
+    root = _copy_root(run, "semantickitti", tmp_path / "kitti")
+
+    def scored_points() -> int:
+        assert main([str(tiny_run), f"data.roots.semantickitti={root}", "--datasets", "semantickitti",
+                     "--out", str(tmp_path / "eval"), "--json", str(tmp_path / "scores.json"), "--no-confusion",
+                     "--no-progress"]) == 0
+        return json.loads((tmp_path / "scores.json").read_text())["datasets"]["semantickitti"]["num_points"]
+
+    before = scored_points()
+    far = np.array([[1e30, 0, 0, 0.5], [0, -2e4, 1, 0.5], [3e4, 3e4, -3e4, 0.1]], np.float32)
+    for scan in root.glob("sequences/*/velodyne/*.bin"):
+        label = scan.parent.parent / "labels" / (scan.stem + ".label")
+        if label.exists():
+            np.concatenate([np.fromfile(scan, dtype=np.float32).reshape(-1, 4), far]).tofile(scan)
+            np.concatenate([np.fromfile(label, dtype=np.uint32), np.full(3, 40, np.uint32)]).tofile(label)  # road
+    added = scored_points() - before
+    assert added > 0 and added % len(far) == 0, added
+
+
 # ------------------------------------------------------------------ 15. operating-system errors
 def test_unwritable_outputs_are_one_line_naming_the_path(run, tiny_run, tmp_path, capsys):
     from m3net.cli import predict, synth, view
@@ -382,6 +407,44 @@ def test_unwritable_outputs_are_one_line_naming_the_path(run, tiny_run, tmp_path
                  lambda: view.main([scan, "--dataset", "semantickitti", "--out", str(blocker / "v.html")])):
         line = _error_line(capsys, call)
         assert str(blocker) in line and ("Not a directory" in line or "File exists" in line), line
+
+
+@pytest.mark.parametrize("prog", ["train", "evaluate", "corrupt", "cache_features", "viz"])
+def test_every_other_command_writing_under_a_file_is_one_line_naming_the_path(run, tiny_run, tiny_overrides, tmp_path,
+                                                                             capsys, prog):
+    """The commands the test above does not drive, each with a valid job whose output folder lies
+    under a plain file (what a read-only folder is to root, who may write anywhere else)."""
+    import importlib
+
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a folder\n")
+    kitti = str(run.setup.reader("semantickitti", "val").root)
+    nuscenes = str(run.setup.reader("nuscenes", "val").root)
+    point_mlp = ["model.backbone.name=point_mlp", "model.backbone.channels=[16, 16]"]
+    argv = {
+        "train": ["--run-dir", str(blocker / "run"), *tiny_overrides, *point_mlp],
+        "evaluate": [str(tiny_run), "--datasets", "semantickitti", "--out", str(blocker / "eval"), "--no-progress"],
+        "corrupt": ["semantickitti", kitti, str(blocker / "c"), "--max-scans", "1", "--corruptions", "fog",
+                    "--severities", "light", "--quiet"],
+        "cache_features": ["images", "data.datasets=[nuscenes]", f"data.roots.nuscenes={nuscenes}",
+                           "model.image_encoder.input_hw=[64, 112]", "--splits", "train", "--out", str(blocker / "cache"),
+                           "--quiet", "--limit", "1"],
+        "viz": ["pca", "--config", "quickstart", *tiny_overrides, "--out", str(blocker / "f.png"), "--batches", "1",
+                "--max-per-dataset", "20"],
+    }[prog]
+    main = importlib.import_module(f"m3net.cli.{prog}").main
+    line = _error_line(capsys, lambda: main(argv))
+    assert str(blocker) in line and ("Not a directory" in line or "File exists" in line), line
+
+
+def test_a_permission_error_says_the_folder_is_not_writable(tmp_path):
+    import errno
+
+    from m3net.cli._errors import describe_os_error
+
+    for code in (errno.EACCES, errno.EROFS):
+        line = describe_os_error(OSError(code, os.strerror(code), str(tmp_path / "out")))
+        assert line.startswith(f"{tmp_path / 'out'}: {os.strerror(code)}") and "not writable" in line, line
 
 
 def test_a_checkpoint_write_that_fails_says_the_disk_is_full(tmp_path, monkeypatch):
@@ -437,8 +500,8 @@ def test_a_yaml_alias_bomb_or_a_self_referencing_alias_is_refused_at_once(tmp_pa
 
 
 # ------------------------------------------------------------------ 19. the HTML viewer's page
-def test_viewer_pages_for_odd_scan_names_are_valid_and_written_whole(tmp_path, capsys):
-    from m3net.cli import view
+def test_viewer_pages_for_odd_scan_names_are_valid_and_written_whole(run, tiny_run, tmp_path, capsys):
+    from m3net.cli import predict, view
     from m3net.viz import write_scan_html
 
     points = np.random.default_rng(0).normal(size=(50, 3))
@@ -456,6 +519,13 @@ def test_viewer_pages_for_odd_scan_names_are_valid_and_written_whole(tmp_path, c
     np.concatenate([points, np.zeros((50, 1))], axis=1).astype(np.float32).tofile(scan)
     assert view.main([str(scan), "--dataset", "semantickitti", "--out", str(tmp_path / "v.html")]) == 0
     assert (tmp_path / "v.html").stat().st_size > 1000 and not list(tmp_path.glob(".*tmp"))
+    # m3net-predict --html on such a scan (a real one of the tiny run, renamed)
+    shutil.copy(run.setup.reader("semantickitti", "val")[0].source, scan)
+    assert predict.main([str(tiny_run), str(scan), "--dataset", "semantickitti", "--out", str(tmp_path / "pred"),
+                         "--html", "--no-png", "--no-progress"]) == 0
+    pages = list((tmp_path / "pred").glob("*_view.html"))
+    assert len(pages) == 1 and os.fsencode(pages[0].name).startswith(b"\xff000000")
+    assert "\\udcff000000.bin" in pages[0].read_text(encoding="utf-8").split("</title>", 1)[0]
 
 
 # ------------------------------------------------------------------------- 20. atomic writes
@@ -492,6 +562,39 @@ def test_grid_pool_names_the_bad_argument(positions, batch, match):
 
     with pytest.raises(ValueError, match=f"grid_pool: {match}"):
         ops.grid_pool(positions(), batch(), 0.5)
+
+
+@pytest.mark.parametrize("grid_size", [0.0, -1.0, float("nan"), float("inf"), "0.5", None, True])
+def test_grid_pool_refuses_a_grid_size_that_is_not_a_positive_number(grid_size):
+    from m3net import ops
+
+    with pytest.raises(ValueError, match=r"^grid_pool: grid_size must be a positive finite number, got "):
+        ops.grid_pool(torch.rand(4, 3), torch.zeros(4, dtype=torch.long), grid_size)
+
+
+
+def test_grid_pool_takes_any_real_grid_size():
+    from m3net import ops
+
+    positions, batch = torch.rand(30, 3) * 4, torch.zeros(30, dtype=torch.long)
+    cells = [ops.grid_pool(positions, batch, size).cluster for size in (1, 1.0, np.float32(1.0), np.int64(1))]
+    assert all(torch.equal(c, cells[0]) for c in cells[1:])
+
+
+def test_grid_pool_names_its_own_bad_points():
+    """A NaN point is named by its own index (the per-sample minimum it poisons would otherwise blame
+    another point), and a span too wide for the cell grid names grid_pool and the grid size."""
+    from m3net import ops
+
+    positions = torch.tensor([[0.0, 0.0, 0.0], [float("nan"), 0.0, 0.0], [1.0, 1.0, 1.0], [2.0, 2.0, 2.0]])
+    batch = torch.zeros(4, dtype=torch.long)
+    with pytest.raises(ValueError, match=r"^grid_pool: point 1 has a non-finite coordinate"):
+        ops.grid_pool(positions, batch, 0.5)
+    positions[1, 0] = 1e30
+    with pytest.raises(ValueError, match=r"^grid_pool: the points of a sample span more cells of 0.5"):
+        ops.grid_pool(positions, batch, 0.5)
+    positions[1] = positions[2]  # the outlier moved into point 2's cell: the scan pools
+    assert ops.grid_pool(positions, batch, 0.5).cluster.tolist() == [0, 1, 1, 2]
 
 
 def test_resuming_from_a_checkpoint_without_training_state_is_one_error(tiny_run, tmp_path, capsys):

@@ -25,6 +25,7 @@ from torch.nn import functional as F
 from common import environment, load_scan, print_table, rotated_copies, write_json
 
 BACKBONES = {"ptv3": "m3net-data-ptv3", "ptv2": "m3net-data-ptv2", "minkunet": "m3net-data"}
+CHECKPOINTABLE = ("ptv2", "ptv3")  # backbones with a model.backbone.<name>.checkpoint option
 NUM_CLASSES = 19
 
 
@@ -50,7 +51,8 @@ def build(name: str, device: torch.device, grid_scale: float = 1.0, checkpoint: 
     if name == "ptv2":  # PTv3 and MinkUNet pool by voxel strides, which scale with --voxel already
         grid = cfg.model.backbone.ptv2.grid_sizes
         cfg.model.backbone.ptv2.grid_sizes = [g * grid_scale for g in grid]
-        cfg.model.backbone.ptv2.checkpoint = checkpoint
+    if name in CHECKPOINTABLE:
+        cfg.model.backbone[name].checkpoint = checkpoint
     # Three datasets, every class allowed in each (the labels are random anyway).
     return build_model(cfg.model, torch.ones(3, NUM_CLASSES, dtype=torch.bool)).to(device).train()
 
@@ -114,7 +116,7 @@ def bench_one(name: str, batch, device: torch.device, amp: bool, iters: int, war
     params = sum(p.numel() for p in model.backbone.parameters())
     return {
         "backbone": name, "preset": BACKBONES[name], "backbone_params": params,
-        "checkpoint": checkpoint if name == "ptv2" else None,
+        "checkpoint": checkpoint if name in CHECKPOINTABLE else None,
         "precision": "amp-fp16" if amp else "fp32", "voxels": int(labels.shape[0]),
         "median_step_ms": statistics.median(times) * 1e3,
         "peak_gpu_mib": torch.cuda.max_memory_allocated(device) / 2**20 if device.type == "cuda" else None,
@@ -132,8 +134,8 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=None, help="untimed steps (default 3 on CUDA, 1 on CPU)")
     parser.add_argument("--grid-scale", type=float, default=1.0,
                         help="multiply PTv2's grid-pooling sizes (keep the hierarchy when --voxel is coarse)")
-    parser.add_argument("--ptv2-checkpoint", default="off", choices=["off", "on", "both"],
-                        help="PTv2 activation checkpointing (model.backbone.ptv2.checkpoint): off, on, or a row of each")
+    parser.add_argument("--checkpoint", "--ptv2-checkpoint", dest="checkpoint", default="off", choices=["off", "on", "both"],
+                        help="activation checkpointing of the PTv2+ / PTv3 blocks (also accepted as --ptv2-checkpoint)")
     parser.add_argument("--profile", type=int, default=0, metavar="STEPS",
                         help="after timing, profile STEPS more steps and print the top operators")
     parser.add_argument("--domains", default="0",
@@ -155,7 +157,7 @@ def main() -> None:
         batch = make_batch(batch_size, args.voxel, device, [domains[i % len(domains)] for i in range(batch_size)])
         for precision in precisions:
             for name in args.backbones.split(","):
-                variants = {"off": [False], "on": [True], "both": [False, True]}[args.ptv2_checkpoint] if name == "ptv2" else [False]
+                variants = {"off": [False], "on": [True], "both": [False, True]}[args.checkpoint] if name in CHECKPOINTABLE else [False]
                 for checkpoint in variants:
                     try:
                         row = {"batch": batch_size,
@@ -163,7 +165,7 @@ def main() -> None:
                                            args.profile, checkpoint)}
                     except torch.cuda.OutOfMemoryError:
                         row = {"batch": batch_size, "backbone": name, "precision": precision,
-                               "checkpoint": checkpoint if name == "ptv2" else None, "median_step_ms": "OOM"}
+                               "checkpoint": checkpoint if name in CHECKPOINTABLE else None, "median_step_ms": "OOM"}
                     if row["median_step_ms"] == "OOM":  # outside the handler: its traceback held the model
                         gc.collect()
                         torch.cuda.empty_cache()

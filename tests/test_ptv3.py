@@ -239,3 +239,41 @@ def test_two_iteration_training_of_the_ptv3_preset(tmp_path_factory, tmp_path):
                                           PointTransformerV3)
     assert any("attn.qkv" in k for k in changed) and any("cpe_conv" in k for k in changed)
     assert any("down" in k for k in changed) and any("up" in k for k in changed)
+
+
+def test_checkpointed_blocks_give_the_same_step():
+    """Activation checkpointing changes what backward keeps, not the numbers: same output, same
+    gradients (drop-path masks and order shuffles replayed), running statistics updated once."""
+    coords, feats = _real_scan_tensor(voxel=0.6, half_extent=8.0, copies=2)
+    results = []
+    for checkpoint in (False, True):
+        torch.manual_seed(0)
+        model = PointTransformerV3.from_preset("cpu_tiny", norm_layer=decoupled_norm_layer(2, sync=False),
+                                               drop_path=0.3, checkpoint=checkpoint).double().train()
+        assert all(block.checkpoint == checkpoint for stage in (*model.enc, *model.dec) for block in stage.blocks)
+        torch.manual_seed(1)
+        x = SparseTensor(coords, feats.double().requires_grad_(), sample_domain=torch.tensor([0, 1]))
+        out = model(x).feats
+        out.square().mean().backward()
+        stats = {n: b.clone() for n, b in model.named_buffers()}
+        grads = {n: p.grad.clone() for n, p in model.named_parameters()}
+        grads["input"] = x.feats.grad.clone()
+        results.append((out.detach(), grads, stats))
+    (out0, grads0, stats0), (out1, grads1, stats1) = results
+    torch.testing.assert_close(out1, out0, rtol=0, atol=1e-10)
+    for name in grads0:
+        torch.testing.assert_close(grads1[name], grads0[name], rtol=1e-8, atol=1e-10, msg=name)
+    for name in stats0:
+        torch.testing.assert_close(stats1[name], stats0[name], rtol=0, atol=1e-12, msg=name)
+    assert any("num_batches_tracked" in n and int(b.sum()) > 0 for n, b in stats1.items())
+
+
+def test_checkpoint_is_a_config_key():
+    cfg = load_config("m3net-data-ptv3", ["model.backbone.ptv3.checkpoint=true", "model.backbone.ptv3.enc_channels=[8,16]",
+                                          "model.backbone.ptv3.enc_depths=[1,1]", "model.backbone.ptv3.enc_heads=[1,2]",
+                                          "model.backbone.ptv3.enc_patch_size=[16,16]", "model.backbone.ptv3.dec_channels=[8]",
+                                          "model.backbone.ptv3.dec_depths=[1]", "model.backbone.ptv3.dec_heads=[1]",
+                                          "model.backbone.ptv3.dec_patch_size=[16]"])
+    model = build_model(cfg.model, torch.ones(3, 19, dtype=torch.bool))
+    blocks = [b for stage in (*model.backbone.enc, *model.backbone.dec) for b in stage.blocks]
+    assert blocks and all(b.checkpoint for b in blocks)

@@ -130,6 +130,9 @@ model:
       attn_drop: 0.0
       proj_drop: 0.0
       drop_path: 0.3
+      # Activation checkpointing of every block: backward recomputes the attention and MLP
+      # activations instead of keeping them (less memory, about one more forward of compute).
+      checkpoint: false
   norm:
     type: batchnorm        # batchnorm (shared) | decoupled (per-dataset statistics and affine)
     eps: 0.001

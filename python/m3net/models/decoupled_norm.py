@@ -17,7 +17,7 @@ local statistics and the running buffers drift apart; rank 0's copy is what gets
 from __future__ import annotations
 
 import threading
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from functools import partial
 from typing import Any, Callable, Iterator
 
@@ -26,7 +26,7 @@ import torch.distributed as dist
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-__all__ = ["DecoupledBatchNorm", "decoupled_norm_layer", "frozen_running_statistics"]
+__all__ = ["DecoupledBatchNorm", "decoupled_norm_layer", "frozen_running_statistics", "recomputation_context"]
 
 _frozen = threading.local()
 
@@ -43,6 +43,12 @@ def frozen_running_statistics() -> Iterator[None]:
         yield
     finally:
         _frozen.depth = depth
+
+
+def recomputation_context() -> tuple[Any, Any]:
+    """``context_fn`` for ``torch.utils.checkpoint.checkpoint``: nothing around the first forward,
+    frozen running statistics around the recomputation (the momentum update happened once)."""
+    return nullcontext(), frozen_running_statistics()
 
 
 def _statistics_frozen() -> bool:
@@ -164,9 +170,12 @@ class DecoupledBatchNorm(nn.Module):
         parts = []
         update = not (self.training and _statistics_frozen())
         for d, start, stop in slices:
-            parts.append(F.batch_norm(
-                feats[start:stop], self.running_mean[d] if update else None, self.running_var[d] if update else None,
-                self.weight[d], self.bias[d], training=self.training, momentum=self.momentum, eps=self.eps))
+            # Frozen (a checkpoint's recomputation): the update lands in throwaway copies, so the
+            # call saves the same tensors for backward as the first forward did (checkpoint checks).
+            mean, var = (self.running_mean[d], self.running_var[d]) if update else \
+                (self.running_mean[d].clone(), self.running_var[d].clone())
+            parts.append(F.batch_norm(feats[start:stop], mean, var, self.weight[d], self.bias[d],
+                                      training=self.training, momentum=self.momentum, eps=self.eps))
         if self.training and update:
             with torch.no_grad():
                 for d, _, _ in slices:

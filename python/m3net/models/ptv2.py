@@ -55,8 +55,7 @@ With decoupled BatchNorm each norm has one affine per dataset (8,141,648 for thr
 """
 from __future__ import annotations
 
-import contextlib
-from typing import Any, Callable, NamedTuple, Sequence
+from typing import Callable, NamedTuple, Sequence
 
 import torch
 import torch.utils.checkpoint
@@ -67,7 +66,7 @@ from m3net.ops import gather_neighbors, grid_pool, knn_query, pool_to_voxels, re
 
 from ..sparse import SparseBatchNorm, SparseTensor
 from .build import BACKBONES
-from .decoupled_norm import frozen_running_statistics
+from .decoupled_norm import recomputation_context
 from .minkunet import count_parameters
 
 __all__ = ["PTV2_PRESETS", "GroupedVectorAttention", "PointTransformerV2", "count_parameters", "layer_shapes"]
@@ -230,12 +229,6 @@ class GroupedVectorAttention(nn.Module):
         return torch.einsum("nkgi,nkg->ngi", value, weight.to(value.dtype)).reshape(n, c)
 
 
-def _recomputation_context() -> tuple[Any, Any]:
-    """Checkpoint contexts: nothing for the first forward; frozen running statistics for the
-    recomputation (the norms' momentum update happened once already)."""
-    return contextlib.nullcontext(), frozen_running_statistics()
-
-
 class Block(nn.Module):
     """``checkpoint``: keep only the block's input for backward and recompute its ``[N, k, C]``
     attention intermediates then (activation checkpointing): most of PTv2's training memory, for
@@ -262,7 +255,7 @@ class Block(nn.Module):
         x, domain = points.feats, points.domain
         if self.checkpoint and self.training and torch.is_grad_enabled():
             out = torch.utils.checkpoint.checkpoint(self.residual, x, nbrs, domain, use_reentrant=False,
-                                                    context_fn=_recomputation_context)
+                                                    context_fn=recomputation_context)
         else:
             out = self.residual(x, nbrs, domain)
         return points.with_feats(F.relu(x + self.drop_path(out)))

@@ -40,6 +40,7 @@ from dataclasses import dataclass, field
 from typing import Callable, NamedTuple, Sequence
 
 import torch
+import torch.utils.checkpoint
 from torch import Tensor, nn
 from torch.nn import functional as F
 
@@ -48,6 +49,7 @@ from m3net.ops.serialization import ORDERS, patch_partition, sample_offsets, ser
 
 from ..sparse import SparseBatchNorm, SparseTensor, SubMConv3d
 from .build import BACKBONES
+from .decoupled_norm import recomputation_context
 from .minkunet import count_parameters
 from .ptv2 import DropPath, _rates
 
@@ -165,13 +167,18 @@ def _normed(norm: nn.Module, x: SparseTensor, feats: Tensor) -> Tensor:
 
 
 class Block(nn.Module):
-    """Pre-norm PTv3 block: conditional positional encoding, serialized attention, MLP."""
+    """Pre-norm PTv3 block: conditional positional encoding, serialized attention, MLP.
+
+    ``checkpoint``: keep only the block's input for backward and recompute the rest then
+    (activation checkpointing). The 4x-wide MLP hidden layer, its GELU, qkv and the padded patches
+    are most of PTv3's training memory; recomputing them costs about one more forward."""
 
     def __init__(self, channels: int, heads: int, patch_size: int, norm_layer: NormLayer, mlp_ratio: float = 4.0,
                  qkv_bias: bool = True, attn_drop: float = 0.0, proj_drop: float = 0.0,
-                 drop_path: float = 0.0) -> None:
+                 drop_path: float = 0.0, checkpoint: bool = False) -> None:
         super().__init__()
         self.patch_size = int(patch_size)
+        self.checkpoint = bool(checkpoint)
         self.cpe_conv = SubMConv3d(channels, channels, 3, bias=True)
         self.cpe_linear = nn.Linear(channels, channels)
         self.cpe_norm = norm_layer(channels)
@@ -183,10 +190,20 @@ class Block(nn.Module):
                                  nn.Dropout(proj_drop))
         self.drop_path = DropPath(drop_path)
 
-    def forward(self, x: SparseTensor, patches: Patches) -> SparseTensor:
-        feats = x.feats + _normed(self.cpe_norm, x, self.cpe_linear(self.cpe_conv(x).feats))
+    def body(self, feats: Tensor, x: SparseTensor, patches: Patches) -> Tensor:
+        """The block on ``feats`` at ``x``'s voxels (``x`` lends coordinates and kernel maps)."""
+        x = x.replace_feats(feats)
+        feats = feats + _normed(self.cpe_norm, x, self.cpe_linear(self.cpe_conv(x).feats))
         feats = feats + self.drop_path(self.attn(_normed(self.norm1, x, feats), patches))
-        feats = feats + self.drop_path(self.mlp(_normed(self.norm2, x, feats)))
+        return feats + self.drop_path(self.mlp(_normed(self.norm2, x, feats)))
+
+    def forward(self, x: SparseTensor, patches: Patches) -> SparseTensor:
+        if self.checkpoint and self.training and torch.is_grad_enabled():
+            # The RNG state is replayed, so drop-path draws the same masks in the recomputation.
+            feats = torch.utils.checkpoint.checkpoint(self.body, x.feats, x, patches, use_reentrant=False,
+                                                      context_fn=recomputation_context)
+        else:
+            feats = self.body(x.feats, x, patches)
         return x.replace_feats(feats)
 
 
@@ -261,6 +278,7 @@ class PointTransformerV3(nn.Module):
         shuffle_orders: draw a new order permutation per level in training.
         qkv_bias, attn_drop, proj_drop: attention options.
         drop_path: largest stochastic-depth rate (linear over the encoder blocks, and the decoder's).
+        checkpoint: activation checkpointing of every block (training memory for compute).
         norm_layer: ``norm_layer(C)`` -> module taking a SparseTensor (decoupled BatchNorm).
     """
 
@@ -283,6 +301,7 @@ class PointTransformerV3(nn.Module):
         attn_drop: float = 0.0,
         proj_drop: float = 0.0,
         drop_path: float = 0.3,
+        checkpoint: bool = False,
         norm_layer: NormLayer = SparseBatchNorm,
     ) -> None:
         super().__init__()
@@ -304,7 +323,8 @@ class PointTransformerV3(nn.Module):
         self.in_channels = int(in_channels)
         self.orders = tuple(orders)
         self.shuffle_orders = bool(shuffle_orders)
-        block = dict(mlp_ratio=mlp_ratio, qkv_bias=qkv_bias, attn_drop=attn_drop, proj_drop=proj_drop)
+        block = dict(mlp_ratio=mlp_ratio, qkv_bias=qkv_bias, attn_drop=attn_drop, proj_drop=proj_drop,
+                     checkpoint=checkpoint)
 
         self.stem_conv = SubMConv3d(in_channels, enc_channels[0], stem_kernel)
         self.stem_norm = norm_layer(enc_channels[0])

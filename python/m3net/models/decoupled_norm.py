@@ -166,20 +166,29 @@ class DecoupledBatchNorm(nn.Module):
 
     def _normalize_slices(self, feats: Tensor, slices: tuple[tuple[int, int, int], ...]) -> Tensor:
         """One native (fused) batch norm per contiguous domain slice: the statistics, the running
-        update and the backward are the framework's own kernels, with no per-row routing."""
-        parts = []
+        update and the backward are the framework's own kernels, with no per-row routing.
+
+        The slices cover the rows in order, so the rows are split (not sliced) and the parameters
+        unbound (not indexed): backward then joins the slices' gradients in one ``cat`` and one
+        ``stack``, where a slice or an index per part would zero-fill a full-size gradient, copy
+        into it and accumulate, per slice.
+        """
         update = not (self.training and _statistics_frozen())
-        for d, start, stop in slices:
+        weights, biases = self.weight.unbind(0), self.bias.unbind(0)
+        pieces = (feats,) if len(slices) == 1 else feats.split([stop - start for _, start, stop in slices])
+        parts = []
+        for (d, _, _), piece in zip(slices, pieces):
             # Frozen (a checkpoint's recomputation): the update lands in throwaway copies, so the
             # call saves the same tensors for backward as the first forward did (checkpoint checks).
             mean, var = (self.running_mean[d], self.running_var[d]) if update else \
                 (self.running_mean[d].clone(), self.running_var[d].clone())
-            parts.append(F.batch_norm(feats[start:stop], mean, var, self.weight[d], self.bias[d],
+            parts.append(F.batch_norm(piece, mean, var, weights[d], biases[d],
                                       training=self.training, momentum=self.momentum, eps=self.eps))
         if self.training and update:
             with torch.no_grad():
-                for d, _, _ in slices:
-                    self.num_batches_tracked[d] += 1
+                present = torch.zeros(self.num_domains, dtype=torch.bool)
+                present[[d for d, _, _ in slices]] = True
+                self.num_batches_tracked += present.to(self.num_batches_tracked.device, non_blocking=True)
         return parts[0] if len(parts) == 1 else torch.cat(parts)
 
     def _normalize_routed(self, feats: Tensor, domain: Tensor, routing: Any = None) -> Tensor:

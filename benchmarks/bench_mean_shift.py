@@ -134,7 +134,7 @@ def main() -> None:
         row: dict = {"points": n}
 
         def run_op():
-            return mean_shift(points, BANDWIDTH)
+            return mean_shift(points, None, BANDWIDTH)
 
         row["m3net_s"] = timed(run_op, device, args.repeats)
         ours = run_op()
@@ -168,7 +168,7 @@ def main() -> None:
         row["seeds"] = seeds
         if allowed("dense_sxn") and seeds * n * 3 <= args.dense_limit:
             t0 = time.perf_counter()
-            ref = mean_shift_reference(points.cpu(), BANDWIDTH)
+            ref = mean_shift_reference(points.cpu(), None, BANDWIDTH)
             row["torch_dense_sxn_s"] = projected["dense_sxn"] = time.perf_counter() - t0
             row["labels_equal_dense_sxn"] = bool(np.array_equal(ref[0].numpy(), labels))
         else:

@@ -128,3 +128,45 @@ def test_a_stored_config_imports_its_plugins_and_a_missing_one_is_named(readme_e
     assert BACKBONES["tiny_mlp"] is sys.modules["my_extensions"].TinyMLP
     with pytest.raises(ConfigError, match=r"plugins: cannot import 'no_such_extensions'"):
         load_config("quickstart", ["plugins=[no_such_extensions]"])
+
+
+def test_a_registered_file_format_decides_where_batch_predictions_go(tmp_path):
+    """Batch prediction asks the dataset's FileFormat for the scans of a folder, their names and
+    their files: a new format (SemanticKITTI's files, every prediction flat in one folder named
+    <sequence>-<stem>) changes the layout with no change to m3net.engine.batch_predict."""
+    from m3net.data.datasets import PredictionPaths, SemanticKITTIDataset
+    from m3net.data.datasets.formats import KittiFormat
+    from m3net.data.labels import load_labelmaps
+    from m3net.engine.batch_predict import plan_inputs
+
+    @FILE_FORMATS.register("flat_kitti_test")
+    class FlatKittiFormat(KittiFormat):
+        group_name = "drive"
+
+        def prediction_paths(self, out, key, split):
+            return PredictionPaths(out / "flat" / f"{key.group}-{key.stem}.label")
+
+    try:
+        @DATASETS.register()
+        class FlatKittiDataset(SemanticKITTIDataset):
+            name = "flatkitti_test"
+            info = DatasetInfo("flatkitti_test", 0.05, (-50.0, -50.0, -4.0, 50.0, 50.0, 2.0), 1.73, "flat_kitti_test",
+                               "sequences/<XX>/velodyne/*.bin")
+
+        velodyne = tmp_path / "sequences" / "08" / "velodyne"
+        velodyne.mkdir(parents=True)
+        scan = np.zeros((5, 4), np.float32)
+        scan[:, 0] = np.arange(5)
+        for stem in ("000000", "000001"):
+            scan.tofile(velodyne / f"{stem}.bin")
+        plan = plan_inputs("flatkitti_test", velodyne.parent, tmp_path / "out")
+        assert plan.description.startswith("drive 08 folder")
+        assert [job.semantic for job in plan.jobs] == [tmp_path / "out" / "flat" / f"08-{s}.label" for s in ("000000", "000001")]
+        assert plan.source[0].num_points == 5 and plan.source[0].semantic is None  # no label file beside it
+        plan.layout.label_map = load_labelmaps(["semantickitti"])["semantickitti"]
+        written = plan.layout.write(plan.jobs[1], np.arange(5) % 3, None)
+        assert written == [plan.jobs[1].semantic] and np.fromfile(written[0], np.uint32).shape == (5,)
+        assert not (tmp_path / "out" / "sequences").exists()
+    finally:
+        DATASETS.pop("flatkitti_test", None)
+        del FILE_FORMATS["flat_kitti_test"]

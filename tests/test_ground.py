@@ -57,3 +57,22 @@ def test_percentile_estimator_is_refused():
         load_config("m3net-data", ["data.ground_alignment.mode=percentile"])
     with pytest.raises(ConfigError, match="unknown config key 'data.ground_alignment.percentile'"):
         load_config("m3net-data", ["data.ground_alignment.percentile=2"])
+
+
+def test_a_dataset_without_training_statistics_is_aligned_on_its_own():
+    """What open-vocabulary prediction of a held-out sensor uses: its own height for sensor_height, a
+    per-scan estimate for the estimated modes (there are no training scans of it to average)."""
+    from m3net.engine.data_setup import scan_ground_alignment
+
+    def ground(**section):
+        return {"ground_alignment": section}
+
+    assert scan_ground_alignment(ground(mode="none"), "semanticposs") == (None, None)
+    assert scan_ground_alignment({}, "semanticposs") == (None, None)
+    height = dataset_info("semanticposs").origin_height
+    assert scan_ground_alignment(ground(mode="sensor_height"), "semanticposs") == ([0.0, 0.0, height], None)
+    assert scan_ground_alignment(ground(mode="sensor_height", sensor_height={"semanticposs": 2.5}), "semanticposs") \
+        == ([0.0, 0.0, 2.5], None)
+    assert scan_ground_alignment(ground(mode="ransac", scope="dataset"), "waymo") == (None, "ransac")
+    with pytest.raises(ValueError, match="'percentile' ground estimator was removed"):
+        scan_ground_alignment(ground(mode="percentile"), "waymo")

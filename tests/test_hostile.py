@@ -66,13 +66,14 @@ def test_a_nuscenes_token_never_leaves_the_output_folder(run, tiny_run, tmp_path
 
 def test_the_submission_layout_refuses_a_token_that_is_a_path(tmp_path):
     from m3net._safe_io import UnsafePathError
+    from m3net.data.datasets import FrameKey
     from m3net.engine.batch_predict import SubmissionLayout
 
     layout = SubmissionLayout("nuscenes", tmp_path, split="val")
-    assert layout.nuscenes("ab12")[0] == tmp_path / "lidarseg" / "val" / "ab12_lidarseg.bin"
+    assert layout.job(0, FrameKey("ab12", "ab12")).semantic == tmp_path / "lidarseg" / "val" / "ab12_lidarseg.bin"
     for token in ("../x", "/etc/x", "..", "a/b"):
         with pytest.raises(UnsafePathError):
-            layout.nuscenes(token)
+            layout.job(0, FrameKey(token, token))
 
 
 # ----------------------------------------------------------- 2. cache manifest keys escaping

@@ -375,7 +375,10 @@ def test_open_vocabulary_with_the_training_classes_reproduces_the_supervised_pre
     assert tuple(sample["voxel_size"]) == resolve_voxel_size(run.cfg.data, "semanticposs")
     assert run.cfg.data.ground_alignment.mode == "sensor_height"
     np.testing.assert_allclose(sample["coord"][:, 2], scan.points[:, 2] + dataset_info("semanticposs").origin_height, atol=1e-5)
+    run.model.train()  # a caller's training mode survives a prediction through the head-swapped copy
     assert free.predict_scan(held_out, as_dataset="waymo").shape == ids.shape
+    assert all(module.training for module in run.model.modules())
+    run.model.eval()
     with pytest.raises(ValueError, match="not 'semanticposs'.*as-dataset"):
         free.predict_scan(held_out)
     with pytest.raises(ValueError, match="as_dataset must be one of"):

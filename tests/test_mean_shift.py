@@ -61,7 +61,7 @@ def as_args(case):
 def test_matches_sklearn_on_blobs(dims, k, spread, bandwidth, min_bin_freq, cluster_all):
     x = blobs(500, dims, k, spread, seed=dims * 10 + k)
     want = sklearn_labels(x, bandwidth, min_bin_freq=min_bin_freq, cluster_all=cluster_all)
-    got = mean_shift(torch.from_numpy(x), bandwidth, min_bin_freq=min_bin_freq, cluster_all=cluster_all)
+    got = mean_shift(torch.from_numpy(x), None, bandwidth, min_bin_freq=min_bin_freq, cluster_all=cluster_all)
     assert adjusted_rand_score(want, got.labels.numpy()) == 1.0
     # We keep scikit-learn's centre order, so even the numbering matches.
     np.testing.assert_array_equal(got.labels.numpy(), want)
@@ -82,7 +82,7 @@ def test_real_scan_thing_points_match_sklearn(bandwidth, cluster_all):
     xyz, _ = _kitti_things()
     assert xyz.shape[0] == 1695  # MANIFEST.md: 544 + 990 car, 23 + 138 person points
     want = sklearn_labels(xyz, bandwidth, cluster_all=cluster_all)
-    got = mean_shift(torch.from_numpy(xyz), bandwidth, cluster_all=cluster_all)
+    got = mean_shift(torch.from_numpy(xyz), None, bandwidth, cluster_all=cluster_all)
     assert adjusted_rand_score(want, got.labels.numpy()) == 1.0
     np.testing.assert_array_equal(got.labels.numpy(), want)
 
@@ -98,7 +98,7 @@ def test_real_scan_shifted_to_box_centres_recovers_instances():
         shifted[rows] = (xyz[rows].min(0) + xyz[rows].max(0)) / 2
     shifted += np.random.default_rng(0).normal(0.0, 0.05, xyz.shape)
     want = sklearn_labels(shifted, 1.2)
-    got = mean_shift(torch.from_numpy(shifted), 1.2).labels.numpy()
+    got = mean_shift(torch.from_numpy(shifted), None, 1.2).labels.numpy()
     np.testing.assert_array_equal(got, want)
     annotated = inst > 0
     assert len(np.unique(inst[annotated])) == 12
@@ -113,7 +113,7 @@ def test_batched_call_equals_per_sample_sklearn():
     x = np.concatenate(xs)
     batch = np.concatenate([np.full(len(xi), b) for b, xi in enumerate(xs)])
     perm = np.random.default_rng(3).permutation(len(x))
-    out = mean_shift(torch.from_numpy(x[perm]), bws, torch.from_numpy(batch[perm]))
+    out = mean_shift(torch.from_numpy(x[perm]), torch.from_numpy(batch[perm]), bws)
     labels = np.empty(len(x), dtype=np.int64)
     labels[perm] = out.labels.numpy()
     first = out.first_center(3).numpy()
@@ -138,14 +138,14 @@ def test_matches_reference(case):
 
 
 def test_edge_cases():
-    one = mean_shift(torch.tensor([[1.0, 2.0, 3.0]]), 1.2)
+    one = mean_shift(torch.tensor([[1.0, 2.0, 3.0]]), None, 1.2)
     assert one.labels.tolist() == [0] and one.centers.tolist() == [[1.0, 2.0, 3.0]]
     same = torch.full((1000, 3), -4.25, dtype=torch.float64)
-    out = mean_shift(same, 1.2)
+    out = mean_shift(same, None, 1.2)
     assert out.centers.shape == (1, 3) and (out.labels == 0).all()
     torch.testing.assert_close(out.centers[0], same[0])
     np.testing.assert_array_equal(out.labels.numpy(), sklearn_labels(same.numpy(), 1.2))
-    empty = mean_shift(torch.zeros(0, 3), [1.2, 2.5], torch.zeros(0, dtype=torch.long))
+    empty = mean_shift(torch.zeros(0, 3), torch.zeros(0, dtype=torch.long), [1.2, 2.5])
     assert empty.labels.shape == (0,) and empty.centers.shape == (0, 3) and empty.center_batch.shape == (0,)
     # Every point in a bin of its own: scikit-learn seeds from the points themselves. Here that
     # matters: the bin seed at 1.0 would reach both points and merge them, the points do not.
@@ -153,9 +153,9 @@ def test_edge_cases():
     with pytest.warns(UserWarning, match="Binning data failed"):  # scikit-learn says it falls back
         want = sklearn_labels(two, 1.0)
     assert len(set(want)) == 2
-    np.testing.assert_array_equal(mean_shift(torch.from_numpy(two), 1.0).labels.numpy(), want)
+    np.testing.assert_array_equal(mean_shift(torch.from_numpy(two), None, 1.0).labels.numpy(), want)
     # No bin reaches min_bin_freq: scikit-learn raises; we return no centre and -1 everywhere.
-    none = mean_shift(torch.from_numpy(blobs(50, 3, 2, 0.5, seed=5)), 1.0, min_bin_freq=1000)
+    none = mean_shift(torch.from_numpy(blobs(50, 3, 2, 0.5, seed=5)), None, 1.0, min_bin_freq=1000)
     assert none.centers.shape == (0, 3) and (none.labels == -1).all()
     with pytest.raises(ValueError):
         sklearn_labels(blobs(50, 3, 2, 0.5, seed=5), 1.0, min_bin_freq=1000)
@@ -163,7 +163,7 @@ def test_edge_cases():
 
 def test_float32_points_cluster_like_their_float64_copy():
     x = blobs(400, 3, 6, 0.6, seed=7).astype(np.float32)
-    got = mean_shift(torch.from_numpy(x), 1.2)
+    got = mean_shift(torch.from_numpy(x), None, 1.2)
     np.testing.assert_array_equal(got.labels.numpy(), sklearn_labels(x.astype(np.float64), 1.2))
     assert got.centers.dtype == torch.float32
 
@@ -189,9 +189,15 @@ def test_hostile_inputs(name, make, match):
 def test_wrapper_errors():
     x = torch.rand(10, 3)
     with pytest.raises(ValueError, match="one bandwidth per sample"):
-        mean_shift(x, [1.0, 2.0])
+        mean_shift(x, None, [1.0, 2.0])
     with pytest.raises(ValueError, match="bandwidth"):
-        mean_shift(x, -1.0)
+        mean_shift(x, None, -1.0)
+    # The other point ops' argument order (points, batch, ...): a bandwidth where the batch goes is
+    # refused by name, not read as sample indices.
+    with pytest.raises(TypeError, match=r"mean_shift\(points, batch, bandwidth\): `batch` must be an int64 tensor"):
+        mean_shift(x, [1.0, 2.0], torch.zeros(10, dtype=torch.long))
+    with pytest.raises(TypeError, match="bandwidth"):
+        mean_shift(x, 1.2)
 
 
 def test_opcheck():
@@ -225,8 +231,8 @@ def test_cuda_matches_cpu():
         torch.testing.assert_close(gpu[1].cpu(), cpu[1], rtol=0, atol=1e-9)
         torch.library.opcheck(torch.ops.m3net.mean_shift.default, gpu_case)
     xyz, _ = _kitti_things()
-    cpu = mean_shift(torch.from_numpy(xyz), 1.2)
-    gpu = mean_shift(torch.from_numpy(xyz).cuda(), 1.2)
+    cpu = mean_shift(torch.from_numpy(xyz), None, 1.2)
+    gpu = mean_shift(torch.from_numpy(xyz).cuda(), None, 1.2)
     assert torch.equal(gpu.labels.cpu(), cpu.labels)
     for name, make, match in HOSTILE_CASES:
         if match is not None:

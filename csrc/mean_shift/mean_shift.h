@@ -1,8 +1,8 @@
 // Mean-shift clustering with a flat kernel and bin seeding (scikit-learn's
 // MeanShift(bandwidth, bin_seeding=True, min_bin_freq, cluster_all, max_iter)), batched over the
-// samples of a batch: the shared pipeline, the input validation and the neighbour search that
-// the CPU and CUDA leaf kernels both use, so both backends give the same clusters and fail with
-// the same messages.
+// samples of a batch: the shared pipeline and the neighbour search that the CPU and CUDA leaf
+// kernels both use, so both backends give the same clusters (the argument checks, and with them
+// the same messages on both backends, are check_mean_shift_inputs in m3net/checks.h).
 //
 // Semantics, per sample b with bandwidth h_b (all arithmetic in float64):
 // - Bin seeds: bin = round_half_even(p / h) per dimension; bins are ordered by the first point
@@ -40,16 +40,9 @@
 namespace m3net {
 namespace mean_shift {
 
-constexpr int kMaxDims = 8;
 // Cells are slightly larger than the bandwidth, so rounding in p / cell can never push a point
 // that lies within h of a query outside the query's 3^D neighbourhood.
 constexpr double kCellMargin = 1e-6;
-// |p| / h must stay below this so that bins, cells and cell +- 1 are exact int64 (and float32
-// bins exact integers).
-constexpr double kMaxScaledCoord = 1099511627776.0;  // 2^40
-// |p| bound so that squared distances and window sums stay far from float64 overflow.
-constexpr double kMaxCoord = 1e150;
-
 // Status of a centre during the ordered duplicate suppression.
 constexpr int8_t kUndecided = 0, kKept = 1, kDropped = 2;
 
@@ -130,7 +123,7 @@ M3NET_HD int64_t run_count(int dims) {
 M3NET_HD void run_range(const GridView& g, int64_t sample, const int64_t* base, int64_t run, int64_t& first,
                         int64_t& last) {
   const int dims = g.dims;
-  int64_t key[kMaxDims + 1];
+  int64_t key[kMeanShiftMaxDims + 1];
   key[0] = sample;
   for (int d = 0; d + 1 < dims; ++d) {
     key[1 + d] = base[d] + (run % 3) - 1;
@@ -153,7 +146,7 @@ M3NET_HD void run_range(const GridView& g, int64_t sample, const int64_t* base, 
 template <typename Visit>
 M3NET_HD void for_each_within(const GridView& g, int64_t sample, const double* q, double cell, double radius2,
                               Visit&& visit) {
-  int64_t base[kMaxDims];
+  int64_t base[kMeanShiftMaxDims];
   cell_of(q, g.dims, cell, base);
   const int64_t runs = run_count(g.dims);
   for (int64_t run = 0; run < runs; ++run) {
@@ -176,12 +169,12 @@ M3NET_HD int64_t climb_seed(const GridView& g, int64_t sample, double* m, double
   const int dims = g.dims;
   const int64_t runs = run_count(dims);
   const bool cached = runs <= kMaxCachedRuns;
-  int64_t base[kMaxDims], cached_base[kMaxDims];
+  int64_t base[kMeanShiftMaxDims], cached_base[kMeanShiftMaxDims];
   int64_t first[kMaxCachedRuns], last[kMaxCachedRuns];
   bool have_ranges = false;
   int64_t count = 0;
   for (int64_t completed = 0;; ++completed) {
-    double sum[kMaxDims];
+    double sum[kMeanShiftMaxDims];
     for (int d = 0; d < dims; ++d) sum[d] = 0.0;
     count = 0;
     auto add = [&](int64_t r) {  // a row within the window
@@ -256,49 +249,6 @@ M3NET_HD int64_t nearest_centre(const GridView& g, int64_t sample, const double*
     }
   }
   return best;
-}
-
-// ---- validation --------------------------------------------------------------------------
-
-inline void check_mean_shift_inputs(const at::Tensor& points, const at::Tensor& batch, const at::Tensor& bandwidth,
-                                    int64_t min_bin_freq, int64_t max_iter) {
-  constexpr const char* op = "m3net.mean_shift";
-  check_floating(points, op, "points");
-  check_dim(points, 2, op, "points");
-  TORCH_CHECK_VALUE(points.size(1) >= 1 && points.size(1) <= kMaxDims, op, ": `points` must be [N, D] with 1 <= D <= ",
-                    kMaxDims, ", got shape ", points.sizes());
-  check_floating(bandwidth, op, "bandwidth");
-  check_dim(bandwidth, 1, op, "bandwidth");
-  TORCH_CHECK_VALUE(bandwidth.size(0) >= 1 && bandwidth.size(0) <= kBatchMaxSamples, op,
-                    ": `bandwidth` must hold one value per sample (1 to ", kBatchMaxSamples, " samples), got shape ",
-                    bandwidth.sizes());
-  check_same_device(points, batch, op, "points", "batch");
-  check_same_device(points, bandwidth, op, "points", "bandwidth");
-  TORCH_CHECK_VALUE(batch.dim() == 1 && batch.size(0) == points.size(0), op, ": `batch` must be [N] with N = ",
-                    points.size(0), " (one sample index per point), got shape ", batch.sizes());
-  // Checked on the host on every backend: the op synchronises for its output sizes anyway, and a
-  // bad sample index would otherwise reach ATen's gathers below as a device-side assert.
-  check_dtype(batch, at::kLong, op, "batch");
-  check_values_in_range(batch, 0, bandwidth.size(0), op, "batch");
-  TORCH_CHECK_VALUE(min_bin_freq >= 1, op, ": `min_bin_freq` must be >= 1, got ", min_bin_freq);
-  TORCH_CHECK_VALUE(max_iter >= 0, op, ": `max_iter` must be >= 0, got ", max_iter);
-  const auto bw = bandwidth.to(at::kDouble);
-  const bool bw_ok = at::logical_and(at::isfinite(bw), bw > 0).all().item<bool>();
-  TORCH_CHECK_VALUE(bw_ok, op, ": every bandwidth must be finite and > 0, got ", bw.cpu());
-  if (points.size(0) == 0) return;
-  const auto finite_rows = at::isfinite(points).all(1);
-  if (!finite_rows.all().item<bool>()) {
-    const auto bad = at::logical_not(finite_rows);
-    TORCH_CHECK_VALUE(false, op, ": `points` has ", bad.sum().item<int64_t>(),
-                      " rows with NaN or inf (first at row ", bad.nonzero()[0][0].item<int64_t>(), ")");
-  }
-  const auto magnitude = points.to(at::kDouble).abs().amax(1);
-  const double largest = magnitude.max().item<double>();
-  TORCH_CHECK_VALUE(largest <= kMaxCoord, op, ": a coordinate has magnitude ", largest, "; at most ", kMaxCoord,
-                    " is supported (sums of squares must not overflow)");
-  const double scaled = (magnitude / bw.index_select(0, batch)).max().item<double>();
-  TORCH_CHECK_VALUE(scaled <= kMaxScaledCoord, op, ": a coordinate is ", scaled,
-                    " bandwidths from the origin; at most 2^40 are supported (centre the points first)");
 }
 
 // ---- the pipeline and its per-backend leaf kernels ------------------------------------------

@@ -31,7 +31,7 @@ __global__ void climb_kernel(GridView g, double* __restrict__ modes, int64_t* __
   const int64_t i = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
   if (i >= num_seeds) return;
   const int64_t s = seed_sample[i];
-  double m[kMaxDims];
+  double m[kMeanShiftMaxDims];
   for (int d = 0; d < g.dims; ++d) m[d] = modes[i * g.dims + d];
   intensity[i] = climb_seed(g, s, m, cell[s], radius2[s], stop[s], max_iter);
   for (int d = 0; d < g.dims; ++d) modes[i * g.dims + d] = m[d];

@@ -1,4 +1,4 @@
-// Neighbour queries: validation and the knn_query pipeline (device-agnostic ATen around two leaf
+// Neighbour queries: the knn_query pipeline (device-agnostic ATen around two leaf
 // kernels, see neighbors.h), the CPU leaf kernels (at::parallel_for) and the CPU registration.
 #include <ATen/ATen.h>
 #include <ATen/Dispatch.h>
@@ -10,36 +10,6 @@
 #include "neighbors.h"
 
 namespace m3net {
-
-void check_knn_query_inputs(const at::Tensor& points, const at::Tensor& batch, int64_t k) {
-  constexpr const char* op = "m3net.knn_query";
-  check_floating(points, op, "points");
-  check_dim(points, 2, op, "points");
-  TORCH_CHECK_VALUE(points.size(1) >= 3, op, ": `points` must be [N, >=3], got shape ", points.sizes());
-  check_dtype(batch, at::kLong, op, "batch");
-  check_dim(batch, 1, op, "batch");
-  TORCH_CHECK_VALUE(batch.size(0) == points.size(0), op, ": `batch` has ", batch.size(0),
-                    " entries but `points` has ", points.size(0), " rows");
-  check_same_device(points, batch, op, "points", "batch");
-  TORCH_CHECK_VALUE(k >= 1 && k <= kKnnMaxK, op, ": `k` must be in [1, ", kKnnMaxK, "], got ", k);
-  TORCH_CHECK_VALUE(points.size(0) < (int64_t(1) << 40), op, ": too many points (", points.size(0), ")");
-  if (points.size(0) == 0) return;
-  // Value checks, reported for the first offending point (one device synchronisation).
-  const auto bad_batch = batch.lt(0).logical_or_(batch.gt(kBatchMax));
-  if (bad_batch.any().item<bool>()) {
-    const int64_t i = bad_batch.nonzero().select(1, 0)[0].item<int64_t>();
-    TORCH_CHECK_VALUE(false, op, ": point ", i, " has batch index ", batch[i].item<int64_t>(),
-                      "; batch indices must lie in [0, ", kBatchMax, "]");
-  }
-  const auto coords = points.narrow(1, 0, 3);
-  const auto non_finite = coords.isfinite().all(1).logical_not_();
-  if (non_finite.any().item<bool>()) {
-    const int64_t i = non_finite.nonzero().select(1, 0)[0].item<int64_t>();
-    const auto row = coords[i].to(at::kCPU, at::kDouble);
-    TORCH_CHECK_VALUE(false, op, ": point ", i, " has a non-finite coordinate (", row[0].item<double>(), ", ",
-                      row[1].item<double>(), ", ", row[2].item<double>(), ")");
-  }
-}
 
 std::tuple<at::Tensor, at::Tensor> knn_query_pipeline(const at::Tensor& points, const at::Tensor& batch, int64_t k,
                                                       const KnnKernels& kernels) {
@@ -70,22 +40,6 @@ std::tuple<at::Tensor, at::Tensor> knn_query_pipeline(const at::Tensor& points, 
   const auto sorted_points = xyz.index_select(0, order).contiguous();
   kernels.search(sorted_points, sorted_keys, order, offsets, origin, cell, k, index, distance);
   return {index, distance};
-}
-
-void check_gather_neighbors_inputs(const at::Tensor& src, const at::Tensor& index) {
-  constexpr const char* op = "m3net.gather_neighbors";
-  const auto dt = src.scalar_type();
-  TORCH_CHECK_VALUE(dt == at::kFloat || dt == at::kDouble || dt == at::kHalf || dt == at::kBFloat16, op,
-                    ": `src` must be float32/float64/float16/bfloat16, got ", c10::toString(dt));
-  check_dim(src, 2, op, "src");
-  check_dtype(index, at::kLong, op, "index");
-  check_dim(index, 2, op, "index");
-  check_same_device(src, index, op, "src", "index");
-  if (index.numel() == 0) return;
-  auto [lo, hi] = at::aminmax(index);
-  const int64_t lo_v = lo.item<int64_t>(), hi_v = hi.item<int64_t>();
-  TORCH_CHECK_VALUE(lo_v >= -1 && hi_v < src.size(0), op, ": `index` values must lie in [-1, ", src.size(0),
-                    ") (-1 = no neighbour), got range [", lo_v, ", ", hi_v, "]");
 }
 
 // ---- CPU leaf kernels ------------------------------------------------------------------------

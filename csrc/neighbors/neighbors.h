@@ -37,7 +37,6 @@
 
 namespace m3net {
 
-constexpr int64_t kKnnMaxK = 64;
 constexpr int kKnnGridBits = 16;                 // quantisation bits per axis
 constexpr int kKnnLevels = kKnnGridBits + 1;     // octree levels 0 (finest) .. 16 (the whole sample)
 constexpr int64_t kKnnMortonMask = (int64_t(1) << (3 * kKnnGridBits)) - 1;
@@ -255,18 +254,10 @@ struct KnnKernels {
                  at::Tensor& index, at::Tensor& distance);
 };
 
-// Validation of knn_query's arguments (values too: this synchronises with the device).
-void check_knn_query_inputs(const at::Tensor& points, const at::Tensor& batch, int64_t k);
-
 std::tuple<at::Tensor, at::Tensor> knn_query_pipeline(const at::Tensor& points, const at::Tensor& batch, int64_t k,
                                                       const KnnKernels& kernels);
 
 // Capacity of the per-query heap for k (the smallest of 8, 16, 32, 64 that holds k).
 inline int knn_heap_capacity(int64_t k) { return k <= 8 ? 8 : (k <= 16 ? 16 : (k <= 32 ? 32 : 64)); }
-
-// ---- gather_neighbors ---------------------------------------------------------------------------
-
-// out[n, s] = src[index[n, s]] (zeros where index[n, s] == -1). Checks values (synchronises).
-void check_gather_neighbors_inputs(const at::Tensor& src, const at::Tensor& index);
 
 }  // namespace m3net

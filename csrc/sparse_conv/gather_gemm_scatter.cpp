@@ -121,9 +121,8 @@ std::tuple<at::Tensor, at::Tensor> sparse_conv_backward(
     std::array<bool, 2> output_mask, const RowKernels& kernels) {
   constexpr const char* op = "m3net._sparse_conv_backward";
   const SlotLayout layout = check_slot_layout(group_slots, group_rows, op);
+  check_sparse_conv_grad_out(grad_out_in, weight_in, op);
   check_sparse_conv_inputs(feats_in, weight_in, pairs, layout, grad_out_in.size(0), identity_offset, op);
-  TORCH_CHECK_VALUE(grad_out_in.dim() == 2 && grad_out_in.size(1) == weight_in.size(2), op,
-                    ": `grad_out` must be [num_out, Cout=", weight_in.size(2), "], got ", grad_out_in.sizes());
   const auto feats = feats_in.contiguous();
   const auto weight = weight_in.contiguous();
   const auto grad_out = grad_out_in.to(feats.scalar_type()).contiguous();

@@ -44,11 +44,7 @@ std::tuple<at::Tensor, at::Tensor> segment_reduce_cpu(const at::Tensor& src_in, 
                                                       const std::optional<at::Tensor>& order_in,
                                                       const std::optional<at::Tensor>& offsets_in) {
   const Reduce reduce = parse_reduce(std::string(reduce_name));
-  check_segment_reduce_inputs(src_in, index, num_segments);
-  const bool grouped = order_in.has_value() && offsets_in.has_value();
-  TORCH_CHECK_VALUE(order_in.has_value() == offsets_in.has_value(), "m3net.segment_reduce: give both `order` and ",
-                    "`offsets` or neither");
-  if (grouped) check_grouping(index, num_segments, *order_in, *offsets_in, "m3net.segment_reduce");
+  const bool grouped = check_segment_reduce_inputs(src_in, index, num_segments, order_in, offsets_in);
   const auto src = src_in.contiguous();
   const int64_t channels = src.size(1);
   auto out = at::zeros({num_segments, channels}, src.options());

@@ -73,11 +73,7 @@ std::tuple<at::Tensor, at::Tensor> segment_reduce_cuda(const at::Tensor& src_in,
                                                        const std::optional<at::Tensor>& order_in,
                                                        const std::optional<at::Tensor>& offsets_in) {
   const Reduce reduce = parse_reduce(std::string(reduce_name));
-  check_segment_reduce_inputs(src_in, index_in, num_segments);
-  TORCH_CHECK_VALUE(order_in.has_value() == offsets_in.has_value(), "m3net.segment_reduce: give both `order` and ",
-                    "`offsets` or neither");
-  const bool grouped = order_in.has_value();
-  if (grouped) check_grouping(index_in, num_segments, *order_in, *offsets_in, "m3net.segment_reduce");
+  const bool grouped = check_segment_reduce_inputs(src_in, index_in, num_segments, order_in, offsets_in);
   const auto index = index_in.contiguous();
   c10::cuda::CUDAGuard guard(src_in.device());
   const auto src = src_in.contiguous();

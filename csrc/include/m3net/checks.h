@@ -22,6 +22,7 @@
 #include <cmath>
 #include <cstdlib>
 #include <limits>
+#include <optional>
 #include <string>
 #include <vector>
 
@@ -215,7 +216,10 @@ inline void check_grouping(const at::Tensor& index, int64_t num_segments, const 
                     ": `order` lists some row more than once (it must be a permutation of the rows)");
 }
 
-inline void check_segment_reduce_inputs(const at::Tensor& src, const at::Tensor& index, int64_t num_segments) {
+// Returns whether the rows come grouped by segment (`order` and `offsets` given).
+inline bool check_segment_reduce_inputs(const at::Tensor& src, const at::Tensor& index, int64_t num_segments,
+                                        const std::optional<at::Tensor>& order,
+                                        const std::optional<at::Tensor>& offsets) {
   constexpr const char* op = "m3net.segment_reduce";
   TORCH_CHECK_VALUE(at::isFloatingType(src.scalar_type()), op, ": `src` must be a floating tensor, got ",
                     c10::toString(src.scalar_type()));
@@ -225,6 +229,9 @@ inline void check_segment_reduce_inputs(const at::Tensor& src, const at::Tensor&
   check_index(index, num_segments, op, "index");
   TORCH_CHECK_VALUE(index.size(0) == src.size(0), op, ": `index` has ", index.size(0), " entries but `src` has ",
                     src.size(0), " rows");
+  TORCH_CHECK_VALUE(order.has_value() == offsets.has_value(), op, ": give both `order` and `offsets` or neither");
+  if (order.has_value()) check_grouping(index, num_segments, *order, *offsets, op);
+  return order.has_value();
 }
 
 inline void check_gather_rows_inputs(const at::Tensor& src, const at::Tensor& index) {
@@ -362,6 +369,14 @@ inline void check_sparse_conv_inputs(const at::Tensor& feats, const at::Tensor& 
   }
 }
 
+// The output gradient of _sparse_conv_backward: [num_out, Cout] for weight [K, Cin, Cout].
+// Checked before check_sparse_conv_inputs, which reads grad_out.size(0) as num_out.
+inline void check_sparse_conv_grad_out(const at::Tensor& grad_out, const at::Tensor& weight, const char* op) {
+  check_dim(weight, 3, op, "weight");
+  TORCH_CHECK_VALUE(grad_out.dim() == 2 && grad_out.size(1) == weight.size(2), op,
+                    ": `grad_out` must be [num_out, Cout=", weight.size(2), "], got ", grad_out.sizes());
+}
+
 // ---- point-to-pixel projection -------------------------------------------------------------
 
 inline void check_image_hw(const at::Tensor& image_hw, int64_t num_cameras, const char* op) {
@@ -445,6 +460,108 @@ inline void check_sample_backward_inputs(const at::Tensor& grad_out, const at::T
   check_sample_inputs(camera_index, uv, image_hw, feature_shape[0], op);
 }
 
+// ---- mean-shift clustering -----------------------------------------------------------------
+
+constexpr int kMeanShiftMaxDims = 8;
+// |p| / h must stay below this so that bins, cells and cell +- 1 are exact int64 (and float32
+// bins exact integers).
+constexpr double kMeanShiftMaxScaledCoord = 1099511627776.0;  // 2^40
+// |p| bound so that squared distances and window sums stay far from float64 overflow.
+constexpr double kMeanShiftMaxCoord = 1e150;
+
+// Values too, on every backend: the op synchronises for its output sizes anyway, and a bad sample
+// index would otherwise reach ATen's gathers as a device-side assert.
+inline void check_mean_shift_inputs(const at::Tensor& points, const at::Tensor& batch, const at::Tensor& bandwidth,
+                                    int64_t min_bin_freq, int64_t max_iter) {
+  constexpr const char* op = "m3net.mean_shift";
+  check_floating(points, op, "points");
+  check_dim(points, 2, op, "points");
+  TORCH_CHECK_VALUE(points.size(1) >= 1 && points.size(1) <= kMeanShiftMaxDims, op,
+                    ": `points` must be [N, D] with 1 <= D <= ", kMeanShiftMaxDims, ", got shape ", points.sizes());
+  check_dtype(batch, at::kLong, op, "batch");
+  TORCH_CHECK_VALUE(batch.dim() == 1 && batch.size(0) == points.size(0), op, ": `batch` must be [N] with N = ",
+                    points.size(0), " (one sample index per point), got shape ", batch.sizes());
+  check_floating(bandwidth, op, "bandwidth");
+  check_dim(bandwidth, 1, op, "bandwidth");
+  TORCH_CHECK_VALUE(bandwidth.size(0) >= 1 && bandwidth.size(0) <= kBatchMaxSamples, op,
+                    ": `bandwidth` must hold one value per sample (1 to ", kBatchMaxSamples, " samples), got shape ",
+                    bandwidth.sizes());
+  check_same_device(points, batch, op, "points", "batch");
+  check_same_device(points, bandwidth, op, "points", "bandwidth");
+  check_values_in_range(batch, 0, bandwidth.size(0), op, "batch");
+  TORCH_CHECK_VALUE(min_bin_freq >= 1, op, ": `min_bin_freq` must be >= 1, got ", min_bin_freq);
+  TORCH_CHECK_VALUE(max_iter >= 0, op, ": `max_iter` must be >= 0, got ", max_iter);
+  const auto bw = bandwidth.to(at::kDouble);
+  const bool bw_ok = at::logical_and(at::isfinite(bw), bw > 0).all().item<bool>();
+  TORCH_CHECK_VALUE(bw_ok, op, ": every bandwidth must be finite and > 0, got ", bw.cpu());
+  if (points.size(0) == 0) return;
+  const auto finite_rows = at::isfinite(points).all(1);
+  if (!finite_rows.all().item<bool>()) {
+    const auto bad = at::logical_not(finite_rows);
+    TORCH_CHECK_VALUE(false, op, ": `points` has ", bad.sum().item<int64_t>(),
+                      " rows with NaN or inf (first at row ", bad.nonzero()[0][0].item<int64_t>(), ")");
+  }
+  const auto magnitude = points.to(at::kDouble).abs().amax(1);
+  const double largest = magnitude.max().item<double>();
+  TORCH_CHECK_VALUE(largest <= kMeanShiftMaxCoord, op, ": a coordinate has magnitude ", largest, "; at most ",
+                    kMeanShiftMaxCoord, " is supported (sums of squares must not overflow)");
+  const double scaled = (magnitude / bw.index_select(0, batch)).max().item<double>();
+  TORCH_CHECK_VALUE(scaled <= kMeanShiftMaxScaledCoord, op, ": a coordinate is ", scaled,
+                    " bandwidths from the origin; at most 2^40 are supported (centre the points first)");
+}
+
+// ---- neighbours ----------------------------------------------------------------------------
+
+constexpr int64_t kKnnMaxK = 64;
+
+// Values too (the first offending point is named): one device synchronisation on CUDA.
+inline void check_knn_query_inputs(const at::Tensor& points, const at::Tensor& batch, int64_t k) {
+  constexpr const char* op = "m3net.knn_query";
+  check_floating(points, op, "points");
+  check_dim(points, 2, op, "points");
+  TORCH_CHECK_VALUE(points.size(1) >= 3, op, ": `points` must be [N, >=3], got shape ", points.sizes());
+  check_dtype(batch, at::kLong, op, "batch");
+  check_dim(batch, 1, op, "batch");
+  TORCH_CHECK_VALUE(batch.size(0) == points.size(0), op, ": `batch` has ", batch.size(0),
+                    " entries but `points` has ", points.size(0), " rows");
+  check_same_device(points, batch, op, "points", "batch");
+  TORCH_CHECK_VALUE(k >= 1 && k <= kKnnMaxK, op, ": `k` must be in [1, ", kKnnMaxK, "], got ", k);
+  TORCH_CHECK_VALUE(points.size(0) < (int64_t(1) << 40), op, ": too many points (", points.size(0), ")");
+  if (points.size(0) == 0) return;
+  const auto bad_batch = batch.lt(0).logical_or_(batch.gt(kBatchMax));
+  if (bad_batch.any().item<bool>()) {
+    const int64_t i = bad_batch.nonzero().select(1, 0)[0].item<int64_t>();
+    TORCH_CHECK_VALUE(false, op, ": point ", i, " has batch index ", batch[i].item<int64_t>(),
+                      "; batch indices must lie in [0, ", kBatchMax, "]");
+  }
+  const auto coords = points.narrow(1, 0, 3);
+  const auto non_finite = coords.isfinite().all(1).logical_not_();
+  if (non_finite.any().item<bool>()) {
+    const int64_t i = non_finite.nonzero().select(1, 0)[0].item<int64_t>();
+    const auto row = coords[i].to(at::kCPU, at::kDouble);
+    TORCH_CHECK_VALUE(false, op, ": point ", i, " has a non-finite coordinate (", row[0].item<double>(), ", ",
+                      row[1].item<double>(), ", ", row[2].item<double>(), ")");
+  }
+}
+
+// out[n, s] = src[index[n, s]] (zeros where index[n, s] == -1). Values too: one device
+// synchronisation on CUDA, where the kernel also asserts each index.
+inline void check_gather_neighbors_inputs(const at::Tensor& src, const at::Tensor& index) {
+  constexpr const char* op = "m3net.gather_neighbors";
+  const auto dt = src.scalar_type();
+  TORCH_CHECK_VALUE(dt == at::kFloat || dt == at::kDouble || dt == at::kHalf || dt == at::kBFloat16, op,
+                    ": `src` must be float32/float64/float16/bfloat16, got ", c10::toString(dt));
+  check_dim(src, 2, op, "src");
+  check_dtype(index, at::kLong, op, "index");
+  check_dim(index, 2, op, "index");
+  check_same_device(src, index, op, "src", "index");
+  if (index.numel() == 0) return;
+  auto [lo, hi] = at::aminmax(index);
+  const int64_t lo_v = lo.item<int64_t>(), hi_v = hi.item<int64_t>();
+  TORCH_CHECK_VALUE(lo_v >= -1 && hi_v < src.size(0), op, ": `index` values must lie in [-1, ", src.size(0),
+                    ") (-1 = no neighbour), got range [", lo_v, ", ", hi_v, "]");
+}
+
 // ---- serialization -------------------------------------------------------------------------
 
 constexpr int64_t kSerializeMaxDepth = 16;
@@ -498,7 +615,8 @@ inline at::Tensor check_patch_partition_inputs(const at::Tensor& offsets, int64_
   for (int64_t r = 0; r + 1 < host.size(0); ++r) {
     TORCH_CHECK_VALUE(v[r] <= v[r + 1], op, ": `offsets` must be non-decreasing, but offsets[", r, "] = ", v[r],
                       " > offsets[", r + 1, "] = ", v[r + 1]);
-  }  return host;
+  }
+  return host;
 }
 
 }  // namespace m3net

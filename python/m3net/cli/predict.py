@@ -44,17 +44,6 @@ import numpy as np
 from m3net.cli._errors import check_bev_size, count_arg, positive_float_arg
 
 
-def write_official_labels(dataset: str, train_ids: np.ndarray, out_dir: Path, stem: str) -> Path:
-    """Predicted train ids -> the dataset's raw / submission ids, written flat in ``out_dir``."""
-    from m3net.engine.batch_predict import PredictionJob, SubmissionLayout
-
-    from m3net.data.datasets import FILE_FORMATS
-
-    layout = SubmissionLayout(dataset, out_dir)
-    target = FILE_FORMATS.lookup(layout.info.file_format)().prediction_name(stem)
-    return layout.write(PredictionJob(stem, 0, Path(out_dir) / target), train_ids, None)[0]
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="m3net-predict",
@@ -132,7 +121,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         run = load_run(args.checkpoint, ["eval.tta.enabled=true"] if args.tta else [], device=args.device, need_data=False)
         if args.classes is not None:
-            from m3net.engine.batch_predict import scan_stem
+            from m3net.data.datasets import scan_stem
             from m3net.engine.open_vocab import predict_file_open_vocabulary
             from m3net.models.encoders import TextCacheError
 
@@ -186,8 +175,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             if single and args.no_png or not single and not args.png:
                 return
             folder = out_dir if single else _pictures_folder(out_dir, job.semantic)
-            stem = job.semantic.name.split(".")[0].removesuffix("_lidarseg").removesuffix("_segment")
-            for kind, path in write_scan_pictures(folder, stem, scan.points, semantic, names, colors, gt=gt,
+            for kind, path in write_scan_pictures(folder, job.stem, scan.points, semantic, names, colors, gt=gt,
                                                   instances=instance, cameras=scan.cameras, extent=args.bev_extent,
                                                   resolution=args.bev_resolution, title=job.name).items():
                 if single:
@@ -212,8 +200,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             if args.html:
                 from m3net.viz import write_scan_html
 
-                stem = plan.jobs[0].semantic.name.split(".")[0].removesuffix("_lidarseg").removesuffix("_segment")
-                html = write_scan_html(scan.points, local, names, colors, gt=gt_file, path=out_dir / f"{stem}_view.html",
+                html = write_scan_html(scan.points, local, names, colors, gt=gt_file,
+                                       path=out_dir / f"{plan.jobs[0].stem}_view.html",
                                        title=Path(args.scan).name)
                 print(f"3-D viewer -> {html}")
         else:

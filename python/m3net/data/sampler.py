@@ -57,14 +57,15 @@ class DomainSpec:
             single scans are turned into samples (prediction).
         transform: its pipeline (``m3net.data.transforms.build_transforms``).
         voxel_size: ``(sx, sy, sz)`` metres.
-        to_unified: ``[C_d]`` int64 unified id of each train id of this dataset.
+        to_unified: ``[C_d]`` int64 unified id of each train id of this dataset; None for a dataset
+            outside the run's label space (its scans are predicted, never scored).
     """
 
     name: str
     dataset: Any
     transform: Compose
     voxel_size: tuple[float, float, float]
-    to_unified: np.ndarray
+    to_unified: np.ndarray | None
 
 
 def scan_to_sample(scan: Any, domain: int, to_unified: np.ndarray | None) -> Sample:

@@ -40,19 +40,18 @@ from __future__ import annotations
 
 import hashlib
 import json
-import re
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Optional, Sequence
 
 import numpy as np
 import torch.utils.data
 
-from m3net._io import atomic_write, atomic_write_text
+from m3net._io import atomic_write_text
 from m3net._progress import format_seconds, progress
-from m3net._safe_io import safe_component
-from m3net.data.datasets import DATASETS, FILE_FORMATS, build_dataset, dataset_info, read_scan_file
+from m3net.data.datasets import FrameKey, PredictionPaths, build_dataset, dataset_info, file_format, read_scan_file
+from m3net.data.datasets.formats.nuscenes import NUSCENES_SUBMISSION_META
 from m3net.data.labels import LabelMap, load_labelmaps
 from m3net.data.scan import DataFormatError, Scan
 
@@ -64,17 +63,12 @@ __all__ = [
     "SubmissionLayout",
     "encode_semantic",
     "is_synthetic_path",
-    "labels_beside",
     "plan_inputs",
     "predict_jobs",
     "split_prediction",
 ]
 
 MANIFEST = "m3net_predict.json"
-# The nuscenes-devkit's submission.json "meta" block. m3net segments from the LiDAR alone at test time
-# (cameras and text only shape training), so use_camera is false; edit the file if your run differs.
-NUSCENES_SUBMISSION_META = {"use_camera": False, "use_lidar": True, "use_radar": False, "use_map": False,
-                            "use_external": False}
 
 
 # ------------------------------------------------------------------------------------- encoding
@@ -82,8 +76,7 @@ def encode_semantic(dataset: str, train_ids: np.ndarray, label_map: Optional[Lab
     """Predicted train ids -> the values of the dataset's submission file (its ``FileFormat``:
     nuScenes uint8 challenge ids 1..16; Waymo int32 raw ``Segmentation.Type`` ids; SemanticKITTI-style
     the raw label ids in the dataset's ``.label`` dtype, instance bits 0)."""
-    file_format = FILE_FORMATS.lookup(dataset_info(dataset).file_format)()
-    return file_format.encode_semantic(np.asarray(train_ids, dtype=np.int64).reshape(-1), dataset, label_map)
+    return file_format(dataset).encode_semantic(np.asarray(train_ids, dtype=np.int64).reshape(-1), dataset, label_map)
 
 
 def split_prediction(prediction: Any) -> tuple[np.ndarray, Optional[np.ndarray]]:
@@ -103,12 +96,6 @@ def split_prediction(prediction: Any) -> tuple[np.ndarray, Optional[np.ndarray]]
     return to_np(semantic).reshape(-1), None if instance is None else to_np(instance).reshape(-1)
 
 
-def _save_array(path: Path, values: np.ndarray) -> Path:
-    if path.suffix == ".npy":
-        return atomic_write(path, lambda handle: np.save(handle, values))
-    return atomic_write(path, lambda handle: handle.write(np.ascontiguousarray(values).tobytes()))
-
-
 # --------------------------------------------------------------------------------------- layout
 @dataclass
 class PredictionJob:
@@ -117,7 +104,8 @@ class PredictionJob:
     name: str  # shown in messages: the frame id or file name
     index: int  # into the plan's source
     semantic: Path  # the semantic (or SemanticKITTI panoptic) file
-    panoptic: Optional[Path] = None  # nuScenes panoptic .npz (written when instances are predicted)
+    panoptic: Optional[Path] = None  # a format's separate instance file (nuScenes .npz), written with instances
+    stem: str = ""  # the scan's name in its files (pictures beside the prediction reuse it)
 
     def outputs(self, with_instances: bool) -> list[Path]:
         return [self.semantic] + ([self.panoptic] if with_instances and self.panoptic is not None else [])
@@ -125,114 +113,53 @@ class PredictionJob:
 
 @dataclass
 class SubmissionLayout:
-    """Where each scan's prediction goes and how it is encoded (see the module doc)."""
+    """Where each scan's prediction goes and how it is encoded: the dataset's ``FileFormat`` decides
+    (see the module doc)."""
 
     dataset: str
     out: Path
-    split: Optional[str] = None  # nuScenes dataset-root mode: lidarseg/<split>/ ... + <split>/submission.json
-    label_map: LabelMap = field(default=None)  # type: ignore[assignment]
+    split: Optional[str] = None  # a dataset root's split (formats whose submission layout names it use it)
+    label_map: Optional[LabelMap] = None  # None: the dataset's shipped label map, loaded at the first write
 
     def __post_init__(self) -> None:
         self.out = Path(self.out)
-        self.info = dataset_info(self.dataset)
-        if self.label_map is None:
-            self.label_map = load_labelmaps([self.dataset])[self.dataset]
+        self.format = file_format(self.dataset)
 
-    # paths ------------------------------------------------------------------------------------
-    def kitti(self, stem: str, sequence: Optional[str]) -> Path:
-        if sequence is None:
-            return self.out / f"{stem}.label"
-        return self.out / "sequences" / sequence / "predictions" / f"{stem}.label"
+    def job(self, index: int, key: FrameKey) -> PredictionJob:
+        """The job of scan ``index`` of the plan's source, named ``key``."""
+        paths = self.format.prediction_paths(self.out, key, self.split)
+        return PredictionJob(key.name, index, paths.semantic, paths.panoptic, key.stem)
 
-    def nuscenes(self, key: str) -> tuple[Path, Optional[Path]]:
-        key = safe_component(key, "nuScenes sample_data token")  # a token read from a table names the files
-        if self.split is None:  # loose files: named by file stem, no token known
-            return self.out / f"{key}_lidarseg.bin", self.out / f"{key}_panoptic.npz"
-        return (self.out / "lidarseg" / self.split / f"{key}_lidarseg.bin",
-                self.out / "panoptic" / self.split / f"{key}_panoptic.npz")
-
-    def waymo(self, frame: str, segment: Optional[str]) -> Path:
-        return (self.out / segment if segment else self.out) / f"{frame}_segment.npy"
-
-    # writing ----------------------------------------------------------------------------------
     def write(self, job: PredictionJob, semantic: np.ndarray, instance: Optional[np.ndarray]) -> list[Path]:
         """Write one scan's files atomically; returns their paths."""
-        from m3net.data.panoptic_format import encode_nuscenes_panoptic, encode_semantickitti_panoptic
-
-        fmt = self.info.file_format
-        written = []
-        if fmt == "kitti" and instance is not None and np.dtype(self.info.label_dtype) == np.uint32:
-            values = encode_semantickitti_panoptic(semantic, instance, self.label_map)
-        else:
-            values = encode_semantic(self.dataset, semantic, self.label_map)
-        written.append(_save_array(job.semantic, values))
-        if fmt == "nuscenes" and instance is not None and job.panoptic is not None:
-            encoded = encode_nuscenes_panoptic(semantic, instance, self.label_map)
-            written.append(atomic_write(job.panoptic, lambda handle: np.savez_compressed(handle, data=encoded)))
-        return written
+        if self.label_map is None:
+            self.label_map = load_labelmaps([self.dataset])[self.dataset]
+        return self.format.write_prediction(PredictionPaths(job.semantic, job.panoptic), semantic, instance,
+                                            self.dataset, self.label_map)
 
     def finish(self, with_instances: bool) -> list[Path]:
         """Files a submission needs besides the per-scan ones (nuScenes ``<split>/submission.json``)."""
-        if self.info.file_format != "nuscenes" or self.split is None:
-            return []
-        path = self.out / self.split / "submission.json"
-        atomic_write_text(path, json.dumps({"meta": NUSCENES_SUBMISSION_META}, indent=2) + "\n")
-        return [path]
+        return self.format.submission_files(self.out, self.split)
 
 
 # ---------------------------------------------------------------------------------------- inputs
 class _FileScans(torch.utils.data.Dataset):
-    """Scan files read with :func:`read_scan_file` (a folder or a single file)."""
+    """Scan files read with :func:`read_scan_file` (a folder or a single file), with the ground truth
+    stored beside them where the format knows where that is."""
 
     def __init__(self, dataset: str, paths: Sequence[Path]):
         self.dataset, self.paths = dataset, list(paths)
+        self.format = file_format(dataset)
 
     def __len__(self) -> int:
         return len(self.paths)
 
     def __getitem__(self, index: int) -> Scan:
         scan = read_scan_file(self.dataset, self.paths[index])
-        scan.semantic = labels_beside(self.dataset, self.paths[index], scan.num_points)
+        scan.semantic = self.format.labels_beside(Path(self.paths[index]), self.dataset, scan.num_points)
         if is_synthetic_path(self.paths[index]):
             scan.meta["synthetic"] = True
         return scan
-
-
-def labels_beside(dataset: str, scan_path: Path, num_points: int) -> Optional[np.ndarray]:
-    """Ground truth stored beside a scan file, as train ids; None when there is none.
-
-    SemanticKITTI-style: ``sequences/XX/labels/NNNNNN.label`` for ``sequences/XX/velodyne/NNNNNN.bin``
-    (the official layout) or ``NNNNNN.label`` in the scan's own folder; Waymo: the frame folder's
-    ``segment.npy``. nuScenes keeps its labels under tokens only its tables know: None.
-    A label file that is there but wrong (size, ids) raises :class:`DataFormatError`, as a reader does.
-    """
-    from m3net.data.datasets.common import load_npy, read_kitti_labels
-
-    scan_path = Path(scan_path)
-    fmt = dataset_info(dataset).file_format
-    label_map = load_labelmaps([dataset])[dataset]
-    if fmt == "waymo":
-        segment = (scan_path if scan_path.is_dir() else scan_path.parent) / "segment.npy"
-        if not segment.is_file():
-            return None
-        raw = load_npy(segment, "segment.npy", kinds="iu").astype(np.int64).reshape(-1)
-        if raw.shape[0] != num_points:
-            raise DataFormatError(segment, f"{raw.shape[0]} labels but the point cloud has {num_points} points")
-        return label_map.map(raw + 1, str(segment))  # segment.npy holds raw id - 1
-    if fmt != "kitti":
-        return None
-    layout = getattr(DATASETS.get(dataset), "layout", None)
-    if layout is None:
-        return None
-    stem = scan_stem(scan_path)
-    candidates = [scan_path.parent / f"{stem}.label"]
-    if scan_path.parent.name == layout.velodyne_dir:
-        candidates.insert(0, scan_path.parent.parent / layout.labels_dir / f"{stem}.label")
-    label_path = next((path for path in candidates if path.is_file()), None)
-    if label_path is None:
-        return None
-    raw, _ = read_kitti_labels(label_path, num_points, layout.label_dtype, layout.semantic_bits)
-    return label_map.map(raw, str(label_path))
 
 
 @dataclass
@@ -259,79 +186,11 @@ def is_synthetic_path(path: str | Path) -> bool:
     return any((parent / "SYNTHETIC_README.md").is_file() for parent in list(path.parents)[:6])
 
 
-def scan_stem(path: Path) -> str:
-    """A scan file's name without its scan suffix (000000.bin -> 000000)."""
-    name = path.name
-    for suffix in (".pcd.bin", ".bin", ".npy"):
-        if name.endswith(suffix):
-            return name[: -len(suffix)]
-    return name
-
-
-_SEQUENCE = re.compile(r"^\d{2,}$")
-
-
-def _file_jobs(layout: SubmissionLayout, paths: Sequence[Path], sequence: Optional[str]) -> list[PredictionJob]:
-    jobs = []
-    fmt = layout.info.file_format
-    for index, path in enumerate(paths):
-        if fmt == "kitti":
-            jobs.append(PredictionJob(path.name, index, layout.kitti(scan_stem(path), sequence)))
-        elif fmt == "nuscenes":
-            semantic, panoptic = layout.nuscenes(scan_stem(path))
-            jobs.append(PredictionJob(path.name, index, semantic, panoptic))
-        else:
-            frame = path if path.is_dir() else path.parent
-            jobs.append(PredictionJob(f"{frame.parent.name}/{frame.name}", index,
-                                      layout.waymo(frame.name, sequence or None)))
-    return jobs
-
-
-def _folder_scans(dataset: str, folder: Path) -> tuple[list[Path], Optional[str]]:
-    """Scan files directly in ``folder`` (and the sequence / segment name it implies); [] if none."""
-    fmt = dataset_info(dataset).file_format
-    if fmt == "waymo":
-        frames = sorted(p.parent for p in folder.glob("*/coord.npy"))
-        if frames:
-            return frames, folder.name
-        if (folder / "coord.npy").is_file():
-            return [folder], folder.parent.name
-        return [], None
-    velodyne = getattr(getattr(DATASETS.get(dataset), "layout", None), "velodyne_dir", "velodyne")
-    if (folder / velodyne).is_dir() and not any(folder.glob("*.bin")):
-        folder = folder / velodyne  # sequences/XX -> sequences/XX/velodyne
-    named = sorted(p for p in folder.iterdir() if p.name.endswith(".bin"))
-    files = [p for p in named if p.is_file()]
-    if len(files) < len(named):  # folders, FIFOs, devices, broken links: never skipped in silence
-        odd = [p.name for p in named if not p.is_file()]
-        raise DataFormatError(folder, f"{len(odd)} of its {len(named)} .bin entries are not regular files "
-                                      f"({', '.join(odd[:5])}{' ...' if len(odd) > 5 else ''}); remove or fix them")
-    sequence = None
-    if fmt == "kitti" and files:
-        name = folder.parent.name if folder.name == velodyne else folder.name
-        sequence = name if _SEQUENCE.match(name) else None
-    return files, sequence
-
-
-def _reader_jobs(layout: SubmissionLayout, reader) -> list[PredictionJob]:
-    jobs = []
-    for index, frame in enumerate(reader.frames):
-        fmt = layout.info.file_format
-        if fmt == "nuscenes":
-            token = frame["channels"]["LIDAR_TOP"]["token"]
-            semantic, panoptic = layout.nuscenes(token)
-            jobs.append(PredictionJob(token, index, semantic, panoptic))
-        elif fmt == "waymo":
-            frame_dir = Path(frame)
-            jobs.append(PredictionJob(f"{frame_dir.parent.name}/{frame_dir.name}", index,
-                                      layout.waymo(frame_dir.name, frame_dir.parent.name)))
-        elif isinstance(frame, tuple) and len(frame) == 2:  # (bin path, sequence)
-            path, sequence = frame
-            jobs.append(PredictionJob(f"{sequence}/{Path(path).name}", index, layout.kitti(scan_stem(Path(path)), str(sequence))))
-        else:  # a flat reader (e.g. KITTI object): one file per frame
-            path = Path(frame[0] if isinstance(frame, tuple) else frame)
-            jobs.append(PredictionJob(path.name, index, layout.kitti(scan_stem(path), None)))
-    return jobs
+def _file_plan(dataset: str, out: str | Path, paths: Sequence[Path], group: Optional[str],
+               description: str) -> InputPlan:
+    layout = SubmissionLayout(dataset, out)
+    jobs = [layout.job(index, layout.format.file_key(path, group)) for index, path in enumerate(paths)]
+    return InputPlan(_FileScans(dataset, paths), jobs, layout, description)
 
 
 def plan_inputs(dataset: str, path: str | Path, out: str | Path, split: Optional[str] = None) -> InputPlan:
@@ -343,20 +202,13 @@ def plan_inputs(dataset: str, path: str | Path, out: str | Path, split: Optional
     path = Path(path).expanduser()
     if not path.exists():
         raise FileNotFoundError(f"scan file or folder not found: {path}")
-    info = dataset_info(dataset)
-    if path.is_file() or (info.file_format == "waymo" and (path / "coord.npy").is_file()):
-        layout = SubmissionLayout(dataset, out)
-        frame = [path]
-        jobs = _file_jobs(layout, frame, None)
-        if info.file_format == "waymo":  # one frame: flat, as before
-            jobs[0].semantic = layout.waymo((path if path.is_dir() else path.parent).name, None)
-        return InputPlan(_FileScans(dataset, frame), jobs, layout, f"scan {path}")
-    files, sequence = _folder_scans(dataset, path)
+    info, scan_format = dataset_info(dataset), file_format(dataset)
+    if scan_format.is_scan(path):  # one scan: its files flat in OUT
+        return _file_plan(dataset, out, [path], None, f"scan {path}")
+    files, group = scan_format.folder_scans(path, dataset)
     if files:
-        layout = SubmissionLayout(dataset, out)
-        where = f"sequence {sequence} " if sequence and info.file_format == "kitti" else ""
-        return InputPlan(_FileScans(dataset, files), _file_jobs(layout, files, sequence), layout,
-                         f"{where}folder {path} ({len(files)} scans)")
+        where = f"{scan_format.group_name} {group} " if group else ""
+        return _file_plan(dataset, out, files, group, f"{where}folder {path} ({len(files)} scans)")
     split = split or "val"
     try:
         reader = build_dataset(dataset, path, split)
@@ -365,10 +217,9 @@ def plan_inputs(dataset: str, path: str | Path, out: str | Path, split: Optional
     if len(reader) == 0:
         raise DataFormatError(path, f"no {dataset} scans found: neither scan files in the folder nor frames of split "
                                     f"{split!r} in a dataset root (expected layout: {info.layout})")
-    layout = SubmissionLayout(dataset, out, split=split if info.file_format == "nuscenes" else None,
-                              label_map=getattr(reader, "label_map", None))
-    return InputPlan(reader, _reader_jobs(layout, reader), layout,
-                     f"split {split} of the {dataset} root {path} ({len(reader)} scans)")
+    layout = SubmissionLayout(dataset, out, split=split, label_map=getattr(reader, "label_map", None))
+    jobs = [layout.job(index, reader.frame_key(index)) for index in range(len(reader))]
+    return InputPlan(reader, jobs, layout, f"split {split} of the {dataset} root {path} ({len(reader)} scans)")
 
 
 # ------------------------------------------------------------------------------------ prediction

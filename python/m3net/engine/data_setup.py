@@ -28,6 +28,7 @@ __all__ = [
     "build_data_setup",
     "resolve_point_range",
     "resolve_voxel_size",
+    "scan_ground_alignment",
     "sensor_height_offset",
 ]
 
@@ -133,6 +134,14 @@ class DataSetup:
             domains.append(DomainSpec(name, reader, transform, self.voxel_sizes[name], self.to_unified[name]))
         return JointDataset(domains, self.feature_keys, mix3d_p=mix3d_p if train else 0.0, cameras=cameras)
 
+    def held_out_domain(self, data_cfg: Mapping[str, Any], name: str) -> DomainSpec:
+        """The eval pipeline of a dataset the run was not trained on (open-vocabulary prediction of
+        its scans): its own voxel size (``data.voxel_size``, else ``DatasetInfo``) and ground
+        alignment (:func:`scan_ground_alignment`), no clip box, no label mapping."""
+        offset, per_scan = scan_ground_alignment(data_cfg, name)
+        transform = build_transforms(None, None, offset, per_scan, train=False)
+        return DomainSpec(name, None, transform, resolve_voxel_size(data_cfg, name), to_unified=None)
+
     def write_budget_lists(self, folder: Path) -> list[Path]:
         """``<folder>/label_budget/<dataset>-<split>.txt`` for every budgeted training reader."""
         from m3net.data.budgets import write_budget_list
@@ -173,19 +182,32 @@ def sensor_height_offset(data_cfg: Mapping[str, Any], name: str) -> list[float]:
     return [0.0, 0.0, float(dataset_info(name).origin_height if height is None else height)]
 
 
-def _ground_offsets(data_cfg: Mapping[str, Any], setup: DataSetup) -> tuple[dict, str | None]:
-    names = setup.names
-    ground = data_cfg.get("ground_alignment") or {"mode": "none"}
-    mode = ground.get("mode", "none")
+def _ground_mode(data_cfg: Mapping[str, Any]) -> str:
+    mode = (data_cfg.get("ground_alignment") or {}).get("mode", "none")
     if mode not in GROUND_MODES:  # the config schema refuses these first; direct callers get the same
         raise ValueError(PERCENTILE_REFUSED if mode == "percentile" else
                          f"data.ground_alignment.mode must be one of {GROUND_MODES}, got {mode!r}")
+    return mode
+
+
+def scan_ground_alignment(data_cfg: Mapping[str, Any], name: str) -> tuple[list[float] | None, str | None]:
+    """``(offset, per-scan mode)`` of dataset ``name`` where no statistics over its training scans
+    decide it: none, ``sensor_height`` (its own height), or any other mode estimated on each scan."""
+    mode = _ground_mode(data_cfg)
     if mode == "none":
-        return {name: None for name in names}, None
+        return None, None
     if mode == "sensor_height":
-        return {name: sensor_height_offset(data_cfg, name) for name in names}, None
-    if ground.get("scope", "dataset") == "scan":
-        return {name: None for name in names}, mode
+        return sensor_height_offset(data_cfg, name), None
+    return None, mode
+
+
+def _ground_offsets(data_cfg: Mapping[str, Any], setup: DataSetup) -> tuple[dict, str | None]:
+    names = setup.names
+    ground = data_cfg.get("ground_alignment") or {"mode": "none"}
+    mode = _ground_mode(data_cfg)
+    if mode in ("none", "sensor_height") or ground.get("scope", "dataset") == "scan":
+        fixed = {name: scan_ground_alignment(data_cfg, name) for name in names}
+        return {name: offset for name, (offset, _) in fixed.items()}, scan_ground_alignment(data_cfg, names[0])[1]
     offsets = {}
     for name in names:
         reader = setup.reader(name, data_cfg["train_split"])

@@ -165,14 +165,19 @@ class Predictor:
         return self.instance_head is not None
 
     @contextmanager
-    def evaluating(self) -> Iterator[None]:
-        """The model in eval mode for the block, its previous mode restored afterwards."""
-        was_training = self.model.training
-        self.model.eval()
+    def evaluating(self, sharing: nn.Module | None = None) -> Iterator[None]:
+        """The model in eval mode for the block, its previous mode restored afterwards; ``sharing`` (a
+        model sharing its modules, e.g. an open-vocabulary head swap) too, restored first so the
+        shared modules end in the model's own mode."""
+        models = [self.model] + ([sharing] if sharing is not None else [])
+        modes = [model.training for model in models]
+        for model in models:
+            model.eval()
         try:
             yield
         finally:
-            self.model.train(was_training)
+            for model, mode in reversed(list(zip(models, modes))):
+                model.train(mode)
 
     def predict_batch(self, batch: PointBatch) -> PointPredictions:
         """Predictions for a collated batch (moved to the device here); call inside :meth:`evaluating`."""

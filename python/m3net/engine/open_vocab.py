@@ -124,39 +124,28 @@ class OpenVocabularyPredictor:
         return scan
 
     def sample_from_scan(self, scan: "Scan", as_dataset: str | None = None) -> dict:
-        """The model-ready sample: the run's eval pipeline, or the held-out geometry (module docstring)."""
+        """The model-ready sample: the run's eval pipeline, or the held-out geometry (module docstring),
+        both made by the one sample path (``JointDataset.sample_from_scan`` + ``finalize``)."""
         scan = self._domain_scan(scan, as_dataset)
         if scan.dataset in self.base.setup.names:
             return self.base.sample_from_scan(scan)
-        from m3net.data.collate import input_features
-        from m3net.data.sampler import clamp_to_voxel_range, scan_to_sample
-        from m3net.data.transforms import build_transforms
+        from m3net.data.sampler import JointDataset
 
-        from .data_setup import resolve_voxel_size, sensor_height_offset
-
-        cfg, name = self.cfg, scan.dataset
-        ground = cfg["data"].get("ground_alignment") or {}
-        mode = ground.get("mode", "none")
-        offset, per_scan = None, None
-        if mode == "sensor_height":
-            offset = sensor_height_offset(cfg["data"], name)
-        elif mode != "none":
-            per_scan = mode  # estimated on this scan (no dataset statistics for a held-out sensor)
-        sample = scan_to_sample(dataclasses.replace(scan, semantic=None, instance=None),
-                                self.base.setup.names.index(as_dataset), None)
-        sample = build_transforms(None, None, offset, per_scan, train=False)(sample, np.random.default_rng(0))
-        sample["voxel_size"] = np.asarray(resolve_voxel_size(cfg["data"], name), dtype=np.float64)
-        sample["coord"] = clamp_to_voxel_range(sample["coord"], sample["voxel_size"])
-        sample["input"] = input_features(sample["coord"], sample["feat"], self.base.samples.feature_keys)
-        return sample
+        # The held-out dataset takes as_dataset's slot: its samples carry that domain index, so the
+        # decoupled BatchNorm reads them with as_dataset's statistics.
+        domain = self.base.setup.names.index(as_dataset)
+        domains = list(self.base.samples.domains)
+        domains[domain] = self.base.setup.held_out_domain(self.cfg["data"], scan.dataset)
+        samples = JointDataset(domains, self.base.samples.feature_keys)
+        unlabelled = dataclasses.replace(scan, semantic=None, instance=None)
+        return samples.finalize(samples.sample_from_scan(domain, unlabelled, np.random.default_rng(0)))
 
     @torch.no_grad()
     def predict_probs(self, scans: Sequence["Scan"], as_dataset: str | None = None) -> list[torch.Tensor]:
         """``[N_i, Q']`` float32 class probabilities (TTA-averaged) of every point of every scan (on the device)."""
         samples = [self.sample_from_scan(scan, as_dataset) for scan in scans]
         batch = collate_samples(samples).to(self.base.device)
-        with self.base.evaluating():  # the backbone is shared with the run's model: its mode comes back after
-            self.model.eval()
+        with self.base.evaluating(self.model):  # shares the run model's backbone: both modes come back after
             probs = predict_points(self.model, batch, self.base.views, self.base.samples.xyz_columns, self.base.autocast)
         offsets = batch.offsets.tolist()
         return [probs[a:b] for a, b in zip(offsets[:-1], offsets[1:])]

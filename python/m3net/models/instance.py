@@ -307,7 +307,7 @@ def panoptic_inference(coord: Tensor, offset: Tensor, semantic: Tensor, batch: T
     group = sample * num_classes + sem[rows] if per_class else sample
     group_bw = bw.repeat_interleave(num_classes) if per_class else bw
     shifted = coord[rows].double() + offset[rows].double()
-    result = mean_shift(shifted, group_bw, group, cluster_all=cluster_all)
+    result = mean_shift(shifted, group, group_bw, cluster_all=cluster_all)
     labels = result.labels
     centre_sample = result.center_batch // num_classes if per_class else result.center_batch
     # Keep clusters with enough points; number the survivors 1..M per scan in centre order.

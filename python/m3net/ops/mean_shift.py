@@ -59,8 +59,8 @@ Bandwidth = Union[float, Sequence[float], Tensor]
 
 def mean_shift(
     points: Tensor,
+    batch: Tensor | None,
     bandwidth: Bandwidth,
-    batch: Tensor | None = None,
     *,
     min_bin_freq: int = 1,
     cluster_all: bool = True,
@@ -68,15 +68,21 @@ def mean_shift(
 ) -> MeanShiftResult:
     """Cluster ``points`` [N, D] (D <= 8) per sample.
 
+    The arguments come in the order of the other point ops (``points, batch, ...``, as in
+    ``voxelize`` and ``knn_query``): ``mean_shift(points, None, 1.2)`` clusters one sample.
+
     Args:
         points: ``[N, D]`` float32/float64.
+        batch: ``[N]`` int64 sample index of each point in ``[0, B)``; None = one sample.
         bandwidth: the flat kernel's radius: one float for every sample, or one per sample ``[B]``
             (mixed-dataset batches: 1.2 for SemanticKITTI samples, 2.5 for nuScenes ...).
-        batch: ``[N]`` int64 sample index of each point in ``[0, B)``; None = one sample.
         min_bin_freq: bins with fewer points do not seed.
         cluster_all: False leaves points farther than ``bandwidth`` from every centre at -1.
         max_iter: at most ``max_iter + 1`` mean steps per seed (scikit-learn's count).
     """
+    if batch is not None and not isinstance(batch, Tensor):
+        raise TypeError(f"mean_shift(points, batch, bandwidth): `batch` must be an int64 tensor or None, got "
+                        f"{type(batch).__name__} (a bandwidth in the batch's place?)")
     bw = torch.as_tensor(bandwidth, dtype=torch.float64).reshape(-1).to(points.device)
     if batch is None:
         if bw.numel() != 1:

@@ -80,7 +80,7 @@ def _cluster_one(x: np.ndarray, bandwidth: float, min_bin_freq: int, cluster_all
     return labels, centers
 
 
-def mean_shift_reference(points: Tensor, bandwidth, batch: Tensor | None = None, *, min_bin_freq: int = 1,
+def mean_shift_reference(points: Tensor, batch: Tensor | None, bandwidth, *, min_bin_freq: int = 1,
                          cluster_all: bool = True, max_iter: int = 300):
     """Same signature and outputs as :func:`m3net.ops.mean_shift` (labels, centers, center_batch)."""
     x_all = points.detach().cpu().double()

@@ -8,8 +8,8 @@ import numpy as np
 import torch.utils.data
 
 from ..scan import DataFormatError, Scan
-from .common import DATASETS, ScanDataset, require_file
-from .formats import FILE_FORMATS, FileFormat
+from .common import DATASETS, FrameKey, ScanDataset, require_file, scan_stem
+from .formats import FILE_FORMATS, FileFormat, PredictionPaths
 from .info import BENCHMARK_DATASETS, DATASET_INFO, DatasetInfo, dataset_info, synthetic_datasets
 from .nuscenes import NuScenesDataset
 from .semantickitti import KittiObjectDataset, SemanticKITTIDataset
@@ -24,8 +24,10 @@ __all__ = [
     "DatasetInfo",
     "FILE_FORMATS",
     "FileFormat",
+    "FrameKey",
     "KittiObjectDataset",
     "NuScenesDataset",
+    "PredictionPaths",
     "RELLIS3DDataset",
     "ScanDataset",
     "SemanticKITTIDataset",
@@ -35,8 +37,10 @@ __all__ = [
     "WaymoDataset",
     "build_dataset",
     "dataset_info",
+    "file_format",
     "read_label_file",
     "read_scan_file",
+    "scan_stem",
     "synthetic_datasets",
 ]
 
@@ -51,6 +55,11 @@ def build_dataset(name: str, root, split: str, load_images: bool = False, **kwar
     return DATASETS[name](root, split, load_images=load_images, **kwargs)
 
 
+def file_format(dataset: str) -> FileFormat:
+    """The :class:`FileFormat` of ``dataset``'s files (its ``DatasetInfo.file_format``)."""
+    return FILE_FORMATS.lookup(dataset_info(dataset).file_format)()
+
+
 def read_scan_file(dataset: str, path: str | Path) -> Scan:
     """One point-cloud file in ``dataset``'s on-disk format -> a validated :class:`Scan` (no labels).
 
@@ -59,11 +68,11 @@ def read_scan_file(dataset: str, path: str | Path) -> Scan:
     ``waymo``: a Pointcept frame folder or its ``coord.npy``). Bad files raise
     :class:`DataFormatError` naming the file.
     """
-    info = dataset_info(dataset)
+    scan_format = file_format(dataset)
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"scan file not found: {path}")
-    points, features = FILE_FORMATS.lookup(info.file_format)().read_points(path, dataset)
+    points, features = scan_format.read_points(path, dataset)
     if len(points) == 0:
         raise DataFormatError(path, "the scan has no points")
     scan = Scan(points=np.ascontiguousarray(points, dtype=np.float32), features=features, semantic=None, instance=None,
@@ -78,6 +87,6 @@ def read_label_file(dataset: str, path: str | Path, num_points: int, submission:
     ``m3net-predict`` writes; nuScenes: challenge ids 1..16, Waymo: raw ids) rather than the
     dataset's ground-truth encoding. Bad files raise :class:`DataFormatError` naming the file.
     """
-    info = dataset_info(dataset)
+    label_format = file_format(dataset)
     path = require_file(path, "prediction file" if submission else "label file")
-    return FILE_FORMATS.lookup(info.file_format)().read_labels(path, dataset, num_points, submission)
+    return label_format.read_labels(path, dataset, num_points, submission)

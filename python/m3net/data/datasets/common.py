@@ -5,6 +5,7 @@ import abc
 import os
 import zipfile
 import zlib
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional, Sequence
 
@@ -17,6 +18,7 @@ from ..labels import LabelMap
 from ..scan import EMPTY_SCAN, CameraView, DataFormatError, Scan
 
 __all__ = [
+    "FrameKey",
     "ScanDataset",
     "check_image_size",
     "compact_instances",
@@ -29,6 +31,7 @@ __all__ = [
     "read_text",
     "require_file",
     "scale_intensity",
+    "scan_stem",
 ]
 
 PathLike = os.PathLike | str
@@ -233,6 +236,30 @@ def camera_view(name: str, image_path: Path, lidar2img: np.ndarray, load: bool,
     return CameraView(name=name, image=image, lidar2img=matrix, image_hw=hw, image_path=str(image_path))
 
 
+SCAN_SUFFIXES = (".pcd.bin", ".bin", ".npy")
+
+
+def scan_stem(path: Path) -> str:
+    """A scan file's name without its scan suffix (000000.bin -> 000000, token.pcd.bin -> token)."""
+    name = Path(path).name
+    for suffix in SCAN_SUFFIXES:
+        if name.endswith(suffix):
+            return name[: -len(suffix)]
+    return name
+
+
+@dataclass(frozen=True)
+class FrameKey:
+    """How one scan is named in the outputs made from it.
+
+    ``name``: shown in messages (``08/000000``, a nuScenes token); ``stem``: its prediction files'
+    name; ``group``: the sequence / segment sub-folder it belongs to (None: none)."""
+
+    name: str
+    stem: str
+    group: Optional[str] = None
+
+
 # name -> reader class ``cls(root, split, load_images=...)``: ``@DATASETS.register()`` on a
 # :class:`ScanDataset` subclass (its ``name``); a dataset without a built-in :class:`DatasetInfo`
 # brings its own as the class attribute ``info``.
@@ -266,6 +293,15 @@ class ScanDataset(torch.utils.data.Dataset, abc.ABC):
 
     def __len__(self) -> int:
         return len(self.frames)
+
+    def frame_key(self, index: int) -> FrameKey:
+        """How frame ``index`` is named in the outputs made from it (batch prediction's files): here
+        the stem of the frame's file, in no group; readers whose frames say more override it."""
+        frame = self.frames[index]
+        path = frame[0] if isinstance(frame, tuple) else frame
+        if isinstance(path, (str, os.PathLike)):
+            return FrameKey(Path(path).name, scan_stem(Path(path)))
+        return FrameKey(f"frame {index}", f"{index:06d}")
 
     def __getitem__(self, index: int) -> Scan:
         scan = self.read_frame(self.frames[index])

@@ -20,7 +20,7 @@ import numpy as np
 from ..._safe_io import UnsafePathError, safe_component
 from ..labels import LabelMap, load_labelmaps
 from ..scan import DataFormatError, Scan
-from .common import DATASETS, ScanDataset, camera_view, compact_instances, load_npz_array, read_points_bin, require_file, scale_intensity
+from .common import DATASETS, FrameKey, ScanDataset, camera_view, compact_instances, load_npz_array, read_points_bin, require_file, scale_intensity
 
 __all__ = ["CAMERA_CHANNELS", "NuScenesDataset", "quaternion_to_matrix", "rigid_transform", "scene_split"]
 
@@ -199,6 +199,11 @@ class NuScenesDataset(ScanDataset):
                 continue
             frames.append({"sample": token, "scene": scene_name, "channels": channels})
         return frames
+
+    def frame_key(self, index: int) -> FrameKey:
+        """The LiDAR ``sample_data`` token: what the devkit's submission files are named by."""
+        token = self.frames[index]["channels"]["LIDAR_TOP"]["token"]
+        return FrameKey(token, token)
 
     def _label_map_from_categories(self) -> LabelMap:
         categories = self._table("category", required=False)

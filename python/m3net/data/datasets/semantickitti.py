@@ -14,8 +14,8 @@ import numpy as np
 
 from ..labels import load_labelmaps, load_labelmaps_raw
 from ..scan import CameraView, DataFormatError, Scan
-from .common import (DATASETS, ScanDataset, camera_view, compact_instances, read_kitti_labels, read_points_bin, read_text,
-                     scale_intensity)
+from .common import (DATASETS, FrameKey, ScanDataset, camera_view, compact_instances, read_kitti_labels, read_points_bin,
+                     read_text, scale_intensity, scan_stem)
 
 __all__ = ["KittiObjectDataset", "SemanticKITTIDataset", "parse_kitti_calib", "read_poses"]
 
@@ -113,6 +113,11 @@ class SemanticKITTIDataset(ScanDataset):
             velodyne = base / seq / self.layout.velodyne_dir
             frames += [(path, seq) for path in sorted(velodyne.glob("*.bin"))]
         return frames
+
+    def frame_key(self, index: int) -> FrameKey:
+        """``<sequence>/<stem>``, in the sequence's group (semantic-kitti-api's ``sequences/XX/``)."""
+        bin_path, seq = self.frames[index]
+        return FrameKey(f"{seq}/{bin_path.name}", scan_stem(bin_path), str(seq))
 
     # -- reading ------------------------------------------------------------------------------
     def label_path(self, bin_path: Path) -> Path:

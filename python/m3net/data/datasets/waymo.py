@@ -23,7 +23,7 @@ import numpy as np
 
 from ..labels import load_labelmaps
 from ..scan import EMPTY_SCAN, DataFormatError, Scan
-from .common import DATASETS, ScanDataset, camera_view, compact_instances, load_npy, require_file, scale_intensity
+from .common import DATASETS, FrameKey, ScanDataset, camera_view, compact_instances, load_npy, require_file, scale_intensity
 
 __all__ = ["CAMERA_NAMES", "WaymoDataset", "camera_calibrations_from_tfrecord", "read_waymo_points", "waymo_lidar2img"]
 
@@ -88,6 +88,11 @@ class WaymoDataset(ScanDataset):
         if self.split not in SPLIT_DIRS:
             raise ValueError(f"waymo: unknown split {self.split!r}; use train, val or test")
         return sorted(p.parent for p in (self.root / SPLIT_DIRS[self.split]).glob("*/*/coord.npy"))
+
+    def frame_key(self, index: int) -> FrameKey:
+        """``<segment>/<frame>``, in the segment's group."""
+        frame_dir = self.frames[index]
+        return FrameKey(f"{frame_dir.parent.name}/{frame_dir.name}", frame_dir.name, frame_dir.parent.name)
 
     def _cameras(self, frame_dir: Path) -> list:
         calib_path = frame_dir.parent / "calib.json"

@@ -2,17 +2,35 @@
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
 import numpy as np
 
+from m3net._io import atomic_write
 from m3net.registry import Registry
 
 from ...labels import LabelMap, load_labelmaps
 from ...scan import DataFormatError
+from ..common import FrameKey, scan_stem
 
-__all__ = ["FILE_FORMATS", "FileFormat", "check_label_count"]
+__all__ = ["FILE_FORMATS", "FileFormat", "PredictionPaths", "check_label_count", "save_array"]
+
+@dataclass(frozen=True)
+class PredictionPaths:
+    """The files one scan's prediction becomes: the semantic (or SemanticKITTI panoptic) file and,
+    for a format that keeps instances in a file of their own, that file."""
+
+    semantic: Path
+    panoptic: Optional[Path] = None
+
+
+def save_array(path: Path, values: np.ndarray) -> Path:
+    """``values`` written atomically: ``.npy`` with a header, anything else as raw bytes."""
+    if path.suffix == ".npy":
+        return atomic_write(path, lambda handle: np.save(handle, values))
+    return atomic_write(path, lambda handle: handle.write(np.ascontiguousarray(values).tobytes()))
 
 
 class FileFormat(ABC):
@@ -22,10 +40,23 @@ class FileFormat(ABC):
     - :meth:`read_labels`: a per-point label file -> train ids (``submission``: predictions in the
       benchmark's submission ids rather than the ground-truth encoding);
     - :meth:`encode_semantic`: predicted train ids -> the values of the submission file;
-    - :meth:`prediction_name`: the submission file of a scan called ``stem``.
+    - :meth:`prediction_name`: the submission file of a scan called ``stem``;
+
+    and what batch prediction needs to work on loose files and write a submission, so that no
+    caller branches on the format:
+
+    - :meth:`is_scan`: whether a path is one scan (a file; Waymo: also a frame folder);
+    - :meth:`folder_scans`: the scans directly in a folder and the sequence / segment it implies;
+    - :meth:`file_key`: how a loose scan file is named in the outputs;
+    - :meth:`labels_beside`: ground truth stored beside a loose scan file;
+    - :meth:`prediction_paths` / :meth:`write_prediction` / :meth:`submission_files`: the
+      submission layout (where each scan's files go, their encoding, the extra files).
 
     Bad files raise :class:`~m3net.data.scan.DataFormatError` naming the file.
     """
+
+    group_name = "group"  # what a sub-folder of scans is called in messages (a sequence, a segment)
+    scan_suffix = ".bin"  # how the scan files of a folder end
 
     @abstractmethod
     def read_points(self, path: Path, dataset: str) -> tuple[np.ndarray, np.ndarray]:
@@ -41,6 +72,53 @@ class FileFormat(ABC):
 
     def prediction_name(self, stem: str) -> str:
         return f"{stem}.label"
+
+    # loose files ------------------------------------------------------------------------------
+    def is_scan(self, path: Path) -> bool:
+        return Path(path).is_file()
+
+    def folder_scans(self, folder: Path, dataset: str) -> tuple[list[Path], Optional[str]]:
+        """Scan files directly in ``folder`` and the group (sequence / segment) they belong to."""
+        return self.scan_files(folder), None
+
+    def file_key(self, path: Path, group: Optional[str]) -> FrameKey:
+        path = Path(path)
+        stem = scan_stem(path)
+        if stem == path.name and path.name.endswith(self.scan_suffix):
+            stem = path.name[: -len(self.scan_suffix)]
+        return FrameKey(path.name, stem, group)
+
+    def labels_beside(self, scan_path: Path, dataset: str, num_points: int) -> Optional[np.ndarray]:
+        """Ground truth stored beside a loose scan file, as train ids; None when there is none (a
+        format whose labels only its dataset's tables can find). A label file that is there but
+        wrong raises :class:`DataFormatError`, as a reader does."""
+        return None
+
+    def scan_files(self, folder: Path) -> list[Path]:
+        """The files directly in ``folder`` whose name ends with :attr:`scan_suffix`; an entry so
+        named that is not a regular file is an error (never skipped in silence)."""
+        named = sorted(p for p in Path(folder).iterdir() if p.name.endswith(self.scan_suffix))
+        files = [p for p in named if p.is_file()]
+        if len(files) < len(named):  # folders, FIFOs, devices, broken links
+            odd = [p.name for p in named if not p.is_file()]
+            raise DataFormatError(folder, f"{len(odd)} of its {len(named)} {self.scan_suffix} entries are not regular files "
+                                          f"({', '.join(odd[:5])}{' ...' if len(odd) > 5 else ''}); remove or fix them")
+        return files
+
+    # submissions ------------------------------------------------------------------------------
+    def prediction_paths(self, out: Path, key: FrameKey, split: Optional[str]) -> PredictionPaths:
+        """Where the prediction of the scan ``key`` goes under ``out`` (``split``: the split of a
+        dataset root, for formats whose submission layout names it)."""
+        return PredictionPaths((out / key.group if key.group else out) / self.prediction_name(key.stem))
+
+    def write_prediction(self, paths: PredictionPaths, semantic: np.ndarray, instance: Optional[np.ndarray],
+                         dataset: str, label_map: LabelMap) -> list[Path]:
+        """One scan's prediction (train ids; instance ids or None) written atomically; returns the files."""
+        return [save_array(paths.semantic, self.encode_semantic(semantic, dataset, label_map))]
+
+    def submission_files(self, out: Path, split: Optional[str]) -> list[Path]:
+        """Files a submission needs besides the per-scan ones, written now; returns them."""
+        return []
 
     @staticmethod
     def label_map(dataset: str, label_map: Optional[LabelMap] = None) -> LabelMap:

@@ -1,17 +1,26 @@
 """nuScenes files: ``.pcd.bin`` points, lidarseg ``.bin`` / panoptic ``.npz`` labels, challenge-id submissions."""
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Optional
 
 import numpy as np
 
+from m3net._io import atomic_write, atomic_write_text
+from m3net._safe_io import safe_component
+
 from ...labels import LabelMap
 from ...scan import DataFormatError
-from ..common import load_npz_array, read_points_bin, scale_intensity
-from .base import FILE_FORMATS, FileFormat, check_label_count
+from ..common import FrameKey, load_npz_array, read_points_bin, scale_intensity
+from .base import FILE_FORMATS, FileFormat, PredictionPaths, check_label_count
 
-__all__ = ["NuScenesFormat"]
+__all__ = ["NUSCENES_SUBMISSION_META", "NuScenesFormat"]
+
+# The nuscenes-devkit's submission.json "meta" block. m3net segments from the LiDAR alone at test time
+# (cameras and text only shape training), so use_camera is false; edit the file if your run differs.
+NUSCENES_SUBMISSION_META = {"use_camera": False, "use_lidar": True, "use_radar": False, "use_map": False,
+                            "use_external": False}
 
 
 @FILE_FORMATS.register("nuscenes")
@@ -43,3 +52,32 @@ class NuScenesFormat(FileFormat):
 
     def prediction_name(self, stem: str) -> str:
         return f"{stem}_lidarseg.bin"
+
+    # submissions ------------------------------------------------------------------------------
+    def prediction_paths(self, out: Path, key: FrameKey, split: Optional[str]) -> PredictionPaths:
+        """A dataset root's split: the devkit's ``lidarseg/<split>/<token>_lidarseg.bin`` (+
+        ``panoptic/<split>/<token>_panoptic.npz``); loose files: flat, named by file stem."""
+        stem = safe_component(key.stem, "nuScenes sample_data token")  # a token read from a table names the files
+        if split is None:
+            return PredictionPaths(out / self.prediction_name(stem), out / f"{stem}_panoptic.npz")
+        return PredictionPaths(out / "lidarseg" / split / self.prediction_name(stem),
+                               out / "panoptic" / split / f"{stem}_panoptic.npz")
+
+    def write_prediction(self, paths: PredictionPaths, semantic: np.ndarray, instance: Optional[np.ndarray],
+                         dataset: str, label_map: LabelMap) -> list[Path]:
+        """With instances also the panoptic ``.npz`` (key ``data``, ``category * 1000 + instance``)."""
+        from ...panoptic_format import encode_nuscenes_panoptic
+
+        written = super().write_prediction(paths, semantic, None, dataset, label_map)
+        if instance is not None and paths.panoptic is not None:
+            encoded = encode_nuscenes_panoptic(semantic, instance, label_map)
+            written.append(atomic_write(paths.panoptic, lambda handle: np.savez_compressed(handle, data=encoded)))
+        return written
+
+    def submission_files(self, out: Path, split: Optional[str]) -> list[Path]:
+        """A dataset root's split: ``<split>/submission.json`` (the ``meta`` block)."""
+        if split is None:
+            return []
+        path = out / split / "submission.json"
+        atomic_write_text(path, json.dumps({"meta": NUSCENES_SUBMISSION_META}, indent=2) + "\n")
+        return [path]

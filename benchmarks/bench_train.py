@@ -86,7 +86,7 @@ def main() -> None:
         _sync(device)
         if i >= warmup:
             step_seconds.append(time.perf_counter() - start)
-    # The bare backbone step on the same batches (issue 17: full trainer step vs bare backbone).
+    # The bare backbone step on the same batches: what the trainer adds around it is the difference.
     model, optimizer = trainer.model, trainer.optimizer
     inputs = []
     with torch.no_grad():

@@ -141,7 +141,7 @@ def _damaged(kind: str, good: bytes) -> bytes:
 def test_damaged_checkpoint_is_one_clear_error(kind, tiny_run, tmp_path, capsys):
     good = (tiny_run / "checkpoints" / "last.pt").read_bytes()
     data = _damaged(kind, good)
-    if kind == "4KB-overwritten":  # the silent case of issue 16: torch itself accepts the file
+    if kind == "4KB-overwritten":  # the silent case: torch itself accepts the file
         (tmp_path / "probe.pt").write_bytes(data)
         torch.load(tmp_path / "probe.pt", weights_only=True)
     run = _run_with(tmp_path, tiny_run, "last.pt", data)

@@ -134,7 +134,7 @@ def test_bad_values_are_refused_the_same_in_files_and_overrides(key, value, expe
 
 
 def test_valid_overrides_of_file_values_are_accepted(tmp_path):
-    # issue 16: a file value of one numeric type used to make a valid override fail, types reversed
+    # a file value of one numeric type must not make a valid override of the other type fail, either way
     (tmp_path / "lr.yaml").write_text("_base_: base\noptimizer:\n  lr: 1\ntrain:\n  grad_clip: 5\n")
     cfg = load_config(tmp_path / "lr.yaml", ["optimizer.lr=0.0005", "train.grad_clip=null", "train.iters_per_epoch=7"])
     assert cfg.optimizer.lr == 0.0005 and cfg.train.grad_clip is None and cfg.train.iters_per_epoch == 7

@@ -322,7 +322,7 @@ def test_nuscenes_without_camera_files_uses_table_sizes(tmp_path):
         build_dataset("nuscenes", tmp_path, "mini_train", load_images=True)[0]
 
 
-# -- empty scans (issue 16.8) ---------------------------------------------------------------------
+# -- empty scans ----------------------------------------------------------------------------------
 
 def test_empty_scan_is_an_error_naming_the_file(tmp_path):
     """A 0-byte .bin + .label (an interrupted download) stops the run with the file's name.
@@ -360,7 +360,7 @@ def test_empty_scan_in_other_layouts(tmp_path):
         scan.validate()
 
 
-# -- every reader error names the file (issue 16.9) -----------------------------------------------
+# -- every reader error names the file --------------------------------------------------------------
 
 def _nuscenes_tables(root: Path) -> dict:
     return {p.stem: json.loads(p.read_text()) for p in (root / "v1.0-mini").glob("*.json")}

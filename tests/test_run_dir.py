@@ -33,7 +33,7 @@ def test_run_dir_names_are_claimed_atomically(tmp_path, monkeypatch):
     first = create_run_dir(runs, "quickstart", "20260101-000000")
     assert first.name == "quickstart-20260101-000000"
     assert create_run_dir(runs, "quickstart", "20260101-000000").name == "quickstart-20260101-000000-1"
-    # The race of issue 16: another run creates the folder between our look and our mkdir. The one
+    # The race: another run creates the folder between our look and our mkdir. The one
     # that loses must move on to the next name, never share the winner's folder.
     real_mkdir = Path.mkdir
     competitor: list[Path] = []

@@ -207,7 +207,7 @@ def test_pandora_beam_table():
 
 def test_raycast_emits_no_runtime_warning():
     """The frame (seed [0, 0, 0, 16]) whose camera rays with an exactly-zero direction component
-    used to hit `inf * 0` in the cylinder test (issue 13 item 8)."""
+    used to hit `inf * 0` in the cylinder test."""
     import warnings
 
     from m3net.data.synthetic import synthesize_frame

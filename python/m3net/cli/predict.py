@@ -93,15 +93,6 @@ def _pictures_folder(out_dir: Path, prediction_file: Path) -> Path:
     return out_dir.joinpath("pictures", *(part for part in relative if part != "predictions"))
 
 
-def _trained_on_synthetic(run) -> bool:
-    """The checkpoint's provenance; older checkpoints: datasets without a root were synthetic."""
-    provenance = getattr(run, "provenance", None) or {}
-    if "synthetic" in provenance:
-        return bool(provenance["synthetic"])
-    roots = run.cfg.data.roots
-    return any(roots.get(name) is None for name in run.setup.names)
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_intermixed_args(argv)
@@ -112,7 +103,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     with cli_errors("m3net-predict"):
         import torch
 
-        from m3net.engine.batch_predict import is_synthetic_path, plan_inputs, predict_jobs, summary
+        from m3net.data.scan import is_synthetic_path
+        from m3net.engine.batch_predict import plan_inputs, predict_jobs, summary
         from m3net.engine.checkpoint import run_folder_of
         from m3net.engine.loaded_run import load_run
         from m3net.metrics.segmentation import ConfusionMatrix, official_absent_policy
@@ -120,8 +112,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         from m3net.viz.pictures import write_scan_pictures
 
         run = load_run(args.checkpoint, ["eval.tta.enabled=true"] if args.tta else [], device=args.device, need_data=False)
+        out_dir = Path(args.out) if args.out else run_folder_of(run.checkpoint_path) / "predictions"
         if args.classes is not None:
-            from m3net.data.datasets import scan_stem
+            from m3net.data.datasets import file_format
             from m3net.engine.open_vocab import predict_file_open_vocabulary
             from m3net.models.encoders import TextCacheError
 
@@ -131,21 +124,20 @@ def main(argv: Sequence[str] | None = None) -> int:
             if args.html or args.labels:
                 print("m3net-predict: error: --html / --labels are not available with --classes", file=sys.stderr)
                 return 2
-            out_dir = Path(args.out) if args.out else run_folder_of(run.checkpoint_path) / "predictions"
+            stem = file_format(args.dataset).file_key(Path(args.scan), None).stem
             try:
                 status = predict_file_open_vocabulary(run, args.scan, args.dataset, args.classes, out_dir,
-                                                      scan_stem(Path(args.scan)), as_dataset=args.as_dataset,
+                                                      stem, as_dataset=args.as_dataset,
                                                       png=not args.no_png, bev=(args.bev_extent, args.bev_resolution))
             except (ValueError, TextCacheError) as exc:  # a linear-head model, a bad class list, no text encoder
                 print(f"m3net-predict: error: {exc}", file=sys.stderr)
                 return 2
-            if _trained_on_synthetic(run) and not is_synthetic_path(args.scan):
+            if run.trained_on_synthetic and not is_synthetic_path(args.scan):
                 warn(_SYNTHETIC_MODEL_WARNING)
             return status
         if args.dataset not in run.setup.names:
             print(f"m3net-predict: error: the model was trained on {run.setup.names}, not {args.dataset!r}", file=sys.stderr)
             return 2
-        out_dir = Path(args.out) if args.out else run_folder_of(run.checkpoint_path) / "predictions"
         plan = plan_inputs(args.dataset, args.scan, out_dir, split=args.split)
         single = len(plan.jobs) == 1 and Path(args.scan).is_file()
         if (args.labels or args.html) and not single:
@@ -189,7 +181,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             print("\nm3net-predict: interrupted; the scans written so far are complete: run the same command again "
                   "to predict the rest", file=sys.stderr)
             return 130
-        if _trained_on_synthetic(run) and not plan.synthetic:  # after the scans were read: a bad file's error comes alone
+        if run.trained_on_synthetic and not plan.synthetic:  # after the scans were read: a bad file's error comes alone
             warn(_SYNTHETIC_MODEL_WARNING)
         if single and result.last is not None:
             scan, local, _ = result.last

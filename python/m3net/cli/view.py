@@ -61,7 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> Path:
-    from m3net.data.datasets import read_label_file
+    from m3net.data.datasets import file_format, read_label_file
     from m3net.data.labels import load_labelmaps
     from m3net.viz import DEFAULT_MAX_POINTS, class_palette, write_scan_html
     from m3net.viz import bev_class_picture
@@ -77,7 +77,7 @@ def run(args: argparse.Namespace) -> Path:
     pred = read_label_file(args.dataset, args.pred, n, submission=True) if args.pred else None
     gt = read_label_file(args.dataset, args.labels, n, submission=False) if args.labels else None
     scan_path = Path(args.scan)
-    stem = scan_path.name.split(".")[0] or "scan"  # 000000.bin, <token>.pcd.bin -> 000000, <token>
+    stem = file_format(args.dataset).file_key(scan_path, None).stem or "scan"  # 000000.bin -> 000000
     out = Path(args.out) if args.out else Path(f"{stem}_view.html")
     title = args.title or scan_path.name
     html = write_scan_html(scan.points, pred, class_names, colors, gt=gt, path=out, title=title,

@@ -7,7 +7,17 @@ from typing import Optional, Union
 
 import numpy as np
 
-__all__ = ["EMPTY_SCAN", "CameraView", "DataFormatError", "Scan"]
+__all__ = ["EMPTY_SCAN", "SYNTHETIC_MARKER", "CameraView", "DataFormatError", "Scan", "is_synthetic_path"]
+
+# m3net-synth writes this file at the root of every benchmark and dataset it generates: the one
+# sign, on disk, that scans are synthetic (binary scan files cannot say it themselves).
+SYNTHETIC_MARKER = "SYNTHETIC_README.md"
+
+
+def is_synthetic_path(path: Union[str, Path], levels: int = 6) -> bool:
+    """Whether ``path`` is, or lies at most ``levels`` folders inside, a folder written by m3net-synth."""
+    path = Path(path).resolve()
+    return any((folder / SYNTHETIC_MARKER).is_file() for folder in [path, *path.parents][: levels + 1])
 
 PathLike = Union[str, Path]
 

@@ -53,7 +53,7 @@ from m3net._progress import format_seconds, progress
 from m3net.data.datasets import FrameKey, PredictionPaths, build_dataset, dataset_info, file_format, read_scan_file
 from m3net.data.datasets.formats.nuscenes import NUSCENES_SUBMISSION_META
 from m3net.data.labels import LabelMap, load_labelmaps
-from m3net.data.scan import DataFormatError, Scan
+from m3net.data.scan import DataFormatError, Scan, is_synthetic_path
 
 __all__ = [
     "BatchResult",
@@ -62,7 +62,6 @@ __all__ = [
     "PredictionJob",
     "SubmissionLayout",
     "encode_semantic",
-    "is_synthetic_path",
     "plan_inputs",
     "predict_jobs",
     "split_prediction",
@@ -178,12 +177,6 @@ class InputPlan:
             return bool(self.source.synthetic)
         paths = getattr(self.source, "paths", [])
         return bool(paths) and is_synthetic_path(paths[0])
-
-
-def is_synthetic_path(path: str | Path) -> bool:
-    """Whether ``path`` lies inside a benchmark written by ``m3net-synth`` (``SYNTHETIC_README.md``)."""
-    path = Path(path).resolve()
-    return any((parent / "SYNTHETIC_README.md").is_file() for parent in list(path.parents)[:6])
 
 
 def _file_plan(dataset: str, out: str | Path, paths: Sequence[Path], group: Optional[str],

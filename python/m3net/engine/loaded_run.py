@@ -75,6 +75,15 @@ class LoadedRun:
     predictor: Predictor
     provenance: dict[str, Any] = field(default_factory=dict)  # what it was trained on (Trainer.provenance)
 
+    @property
+    def trained_on_synthetic(self) -> bool:
+        """Whether any training dataset was synthetic: the checkpoint's provenance; checkpoints from
+        before provenance was stored: a dataset trained without a root was the synthetic one."""
+        if "synthetic" in self.provenance:
+            return bool(self.provenance["synthetic"])
+        roots = self.cfg.data.roots
+        return any(roots.get(name) is None for name in self.setup.names)
+
     def evaluator(self, split: str | None = None) -> Evaluator:
         """An evaluator over ``split`` (default ``data.val_split``) of every dataset of the run."""
         dataset = self.setup.joint_dataset(split or self.cfg.data.val_split, train=False, max_scans=self.cfg.data.eval_max_scans)

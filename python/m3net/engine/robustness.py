@@ -64,12 +64,6 @@ def parse_severities(spec: str | Sequence[str] | None) -> list[str]:
     return [s for s in SEVERITIES if s in out]
 
 
-def _is_synthetic(reader: Any) -> bool:
-    if len(reader) == 0:
-        return False
-    return bool(reader[0].meta.get("synthetic", False))
-
-
 def _corrupted_evaluator(run: Any, split: str, corruption: str | None, severity: str | None, seed: int,
                          synthetic: Mapping[str, bool]) -> Evaluator:
     dataset = run.setup.joint_dataset(split, train=False, max_scans=run.cfg.data.eval_max_scans)
@@ -99,7 +93,7 @@ def corruption_results(run: Any, corruptions: Sequence[str] | str = "all", sever
     names = [n for n in run.setup.names if datasets is None or n in datasets]
     if not names:  # asked-for datasets the run was not trained on are left out; none at all is an error
         raise ValueError(f"none of the datasets {list(datasets or ())} is among the run's {run.setup.names}")
-    synthetic = {name: _is_synthetic(run.setup.reader(name, split)) for name in names}
+    synthetic = {name: bool(getattr(run.setup.reader(name, split), "synthetic", False)) for name in names}
     results: dict[str, dict[str, Any]] = {
         name: {"clean": None, "corruptions": {}, "synthetic": synthetic[name]} for name in names}
     for name in names:

@@ -444,7 +444,7 @@ class PointTransformerV2(nn.Module):
         num_samples = vs.shape[0]
         sample_domain = (x.sample_domain.to(x.device).long() if x.sample_domain is not None
                          else torch.zeros(num_samples, dtype=torch.long, device=x.device))
-        return Points(positions, x.feats, batch, sample_domain[batch]), sample_domain
+        return Points(positions, x.feats, batch, x.voxel_domain), sample_domain
 
     @classmethod
     def from_preset(cls, name: str, **kwargs) -> "PointTransformerV2":

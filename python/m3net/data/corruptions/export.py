@@ -24,14 +24,13 @@ from ..datasets.nuscenes import NuScenesDataset
 from ..datasets.semantickitti import SemanticKITTIDataset
 from ..datasets.waymo import WaymoDataset
 from ..labels import load_labelmaps, load_labelmaps_raw
-from ..scan import Scan
+from ..scan import SYNTHETIC_MARKER, Scan
 from . import corrupt_scan, intensity_full_scale
 from .params import CORRUPTIONS, SEVERITIES, severity_parameters
 
 __all__ = ["export_corrupted", "noise_raw_id"]
 
 _NOISE_KIND = {"fog": "fog", "snow": "snow", "crosstalk": "crosstalk"}
-_MARKERS = ("SYNTHETIC_README.md",)
 
 
 def noise_raw_id(dataset: str, corruption: str) -> int:
@@ -47,10 +46,9 @@ def noise_raw_id(dataset: str, corruption: str) -> int:
 
 def _copy_markers(src_root: Path, dest_root: Path) -> None:
     for directory in (src_root, src_root.parent):
-        for name in _MARKERS:
-            if (directory / name).is_file() and not (dest_root / name).exists():
-                dest_root.mkdir(parents=True, exist_ok=True)
-                shutil.copy2(directory / name, dest_root / name)
+        if (directory / SYNTHETIC_MARKER).is_file() and not (dest_root / SYNTHETIC_MARKER).exists():
+            dest_root.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(directory / SYNTHETIC_MARKER, dest_root / SYNTHETIC_MARKER)
 
 
 def _write_kitti_style(reader: SemanticKITTIDataset, frame, scan: Scan, out: Scan, dest: Path, corruption: str) -> None:

@@ -15,7 +15,7 @@ import torch.utils.data
 from m3net.registry import Registry
 
 from ..labels import LabelMap
-from ..scan import EMPTY_SCAN, CameraView, DataFormatError, Scan
+from ..scan import EMPTY_SCAN, CameraView, DataFormatError, Scan, is_synthetic_path
 
 __all__ = [
     "FrameKey",
@@ -279,8 +279,7 @@ class ScanDataset(torch.utils.data.Dataset, abc.ABC):
         self.label_map = label_map
         if not self.root.is_dir():
             raise FileNotFoundError(f"{self.root}: dataset root does not exist")
-        # m3net-synth writes SYNTHETIC_README.md at its output root: mark every scan read from it.
-        self.synthetic = any((d / "SYNTHETIC_README.md").is_file() for d in (self.root, self.root.parent))
+        self.synthetic = is_synthetic_path(self.root)  # every scan read from it is marked
         self.frames = self.list_frames()
 
     @abc.abstractmethod

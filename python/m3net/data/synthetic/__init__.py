@@ -14,6 +14,7 @@ from typing import Sequence
 
 import numpy as np
 
+from ..scan import SYNTHETIC_MARKER
 from .frame import SyntheticFrame, synthesize_frame
 from .scene import FINE_CLASSES, LAYOUTS, Scene, make_scene
 from .sensors import CAMERA_RIGS, LIDARS
@@ -98,7 +99,7 @@ def generate(root, datasets: Sequence[str] | None = None, num_train: int = 8,
         f"| {d} | {LIDARS[d].name}, {len(LIDARS[d].inclinations_deg)} beams, {LIDARS[d].mount[2]} m | "
         f"{len(CAMERA_RIGS.get(d, ()))} | {WRITERS[d].__doc__.splitlines()[0] if WRITERS[d].__doc__ else ''} |"
         for d in datasets)
-    (root / "SYNTHETIC_README.md").write_text(_README.format(note=SYNTHETIC_NOTE, seed=seed, rows=rows, counts=counts))
+    (root / SYNTHETIC_MARKER).write_text(_README.format(note=SYNTHETIC_NOTE, seed=seed, rows=rows, counts=counts))
     meta = {"synthetic": True, "note": SYNTHETIC_NOTE, "seed": seed, "datasets": list(datasets), "counts": counts,
             "with_images": with_images, "class_maps": with_images, "generator": "m3net.data.synthetic",
             "generator_version": GENERATOR_VERSION, "seconds": time.perf_counter() - started}

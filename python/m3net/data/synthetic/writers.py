@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from ..labels import load_labelmaps
+from ..scan import SYNTHETIC_MARKER
 from .frame import SyntheticFrame
 from .scene import FINE
 from .sensors import LIDARS, velodyne_reflectivity, yaw_matrix
@@ -85,7 +86,7 @@ def _raw_id_by_name(dataset: str, raw_name: str) -> int:
 
 def _write_readme(root: Path, text: str) -> None:
     root.mkdir(parents=True, exist_ok=True)
-    (root / "SYNTHETIC_README.md").write_text(f"# SYNTHETIC dataset\n\n{SYNTHETIC_NOTE}\n\n{text}\n")
+    (root / SYNTHETIC_MARKER).write_text(f"# SYNTHETIC dataset\n\n{SYNTHETIC_NOTE}\n\n{text}\n")
 
 
 class KittiWriter:

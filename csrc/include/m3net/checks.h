@@ -56,6 +56,19 @@ inline void check_same_device(const at::Tensor& a, const at::Tensor& b, const ch
                     name_b, "` is on ", b.device(), "; move both to the same device");
 }
 
+// The point ops' first two arguments: `points` [N, >=3] floating (x, y, z first) and `batch` [N]
+// int64 (the sample of each point), on one device.
+inline void check_points_and_batch(const at::Tensor& points, const at::Tensor& batch, const char* op) {
+  check_floating(points, op, "points");
+  check_dim(points, 2, op, "points");
+  TORCH_CHECK_VALUE(points.size(1) >= 3, op, ": `points` must be [N, >=3], got shape ", points.sizes());
+  check_dtype(batch, at::kLong, op, "batch");
+  check_dim(batch, 1, op, "batch");
+  TORCH_CHECK_VALUE(batch.size(0) == points.size(0), op, ": `batch` has ", batch.size(0), " entries but `points` has ",
+                    points.size(0), " rows");
+  check_same_device(points, batch, op, "points", "batch");
+}
+
 // M3NET_CHECK_INDICES=1: CUDA ops validate index values on the host too (see the file comment).
 inline bool host_index_checks_requested() {
   static const bool requested = [] {
@@ -124,13 +137,7 @@ inline void check_csr_values(const at::Tensor& ptr, int64_t entries, const char*
 
 inline void check_voxelize_inputs(const at::Tensor& points, const at::Tensor& batch, const at::Tensor& voxel_size) {
   constexpr const char* op = "m3net.voxelize";
-  check_floating(points, op, "points");
-  check_dim(points, 2, op, "points");
-  TORCH_CHECK_VALUE(points.size(1) >= 3, op, ": `points` must be [N, >=3], got shape ", points.sizes());
-  check_dtype(batch, at::kLong, op, "batch");
-  check_dim(batch, 1, op, "batch");
-  TORCH_CHECK_VALUE(batch.size(0) == points.size(0), op, ": `batch` has ", batch.size(0), " entries but `points` has ",
-                    points.size(0), " rows");
+  check_points_and_batch(points, batch, op);
   check_floating(voxel_size, op, "voxel_size");
   TORCH_CHECK_VALUE(voxel_size.dim() == 2 && voxel_size.size(1) == 3, op,
                     ": `voxel_size` must be [B, 3] (one row per sample), got shape ", voxel_size.sizes());
@@ -138,7 +145,6 @@ inline void check_voxelize_inputs(const at::Tensor& points, const at::Tensor& ba
   TORCH_CHECK_VALUE(voxel_size.size(0) <= kBatchMaxSamples, op, ": at most ", kBatchMaxSamples,
                     " samples per batch, got ", voxel_size.size(0));
   TORCH_CHECK_VALUE(points.size(0) < (int64_t(1) << 32), op, ": at most 2^32 points");
-  check_same_device(points, batch, op, "points", "batch");
   // A few floats: they may stay on the host (then reading them costs no device sync).
   TORCH_CHECK_VALUE(voxel_size.is_cpu() || voxel_size.device() == points.device(), op, ": `voxel_size` is on ",
                     voxel_size.device(), " but `points` is on ", points.device(),
@@ -517,14 +523,7 @@ constexpr int64_t kKnnMaxK = 64;
 // Values too (the first offending point is named): one device synchronisation on CUDA.
 inline void check_knn_query_inputs(const at::Tensor& points, const at::Tensor& batch, int64_t k) {
   constexpr const char* op = "m3net.knn_query";
-  check_floating(points, op, "points");
-  check_dim(points, 2, op, "points");
-  TORCH_CHECK_VALUE(points.size(1) >= 3, op, ": `points` must be [N, >=3], got shape ", points.sizes());
-  check_dtype(batch, at::kLong, op, "batch");
-  check_dim(batch, 1, op, "batch");
-  TORCH_CHECK_VALUE(batch.size(0) == points.size(0), op, ": `batch` has ", batch.size(0),
-                    " entries but `points` has ", points.size(0), " rows");
-  check_same_device(points, batch, op, "points", "batch");
+  check_points_and_batch(points, batch, op);
   TORCH_CHECK_VALUE(k >= 1 && k <= kKnnMaxK, op, ": `k` must be in [1, ", kKnnMaxK, "], got ", k);
   TORCH_CHECK_VALUE(points.size(0) < (int64_t(1) << 40), op, ": too many points (", points.size(0), ")");
   if (points.size(0) == 0) return;

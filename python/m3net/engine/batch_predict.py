@@ -4,14 +4,15 @@ the benchmarks' submission layouts, resumable.
 Inputs (:func:`plan_inputs`):
 
 - a **dataset root** in its official layout + a split (``val``, ``test`` ...): every frame of the
-  split, read by the dataset's own reader (nuScenes needs the root: the file names of a submission
-  are lidar ``sample_data`` tokens, which only the JSON tables know);
+  split, read and named (``ScanDataset.frame_key``) by the dataset's own reader (nuScenes needs the
+  root: the file names of a submission are lidar ``sample_data`` tokens, which only the JSON tables know);
 - a **folder of scan files**: SemanticKITTI-style ``sequences/XX`` or ``sequences/XX/velodyne``
   (-> sequence ``XX``), any folder of ``.bin`` / ``.pcd.bin`` files, a Waymo segment folder (one
   sub-folder per frame holding ``coord.npy``);
 - one **scan file** (what ``m3net-predict CKPT SCAN`` always did: outputs flat in ``--out``).
 
-Outputs (:class:`SubmissionLayout`), under ``OUT``:
+Outputs (:class:`SubmissionLayout`; each dataset's ``FileFormat`` in ``m3net.data.datasets.formats``
+decides the files, this module never branches on the format), under ``OUT``:
 
 - SemanticKITTI-style datasets: ``sequences/XX/predictions/NNNNNN.label``, uint32 **raw** label ids
   (``instance << 16 | raw id`` when the model predicts instances: the panoptic submission), what

@@ -85,14 +85,6 @@ _SYNTHETIC_MODEL_WARNING = ("this model was trained on the SYNTHETIC benchmark a
                             "on real data first: data.roots.<dataset>=/path)")
 
 
-def _pictures_folder(out_dir: Path, prediction_file: Path) -> Path:
-    """Where a folder / split prediction's pictures go: ``OUT/pictures/`` mirroring the prediction's
-    own sub-folder (``sequences/XX``, a Waymo segment), so scans of two sequences sharing a frame
-    number never overwrite each other's pictures."""
-    relative = prediction_file.parent.relative_to(out_dir).parts
-    return out_dir.joinpath("pictures", *(part for part in relative if part != "predictions"))
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_intermixed_args(argv)
@@ -166,7 +158,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 scored[0] += 1
             if single and args.no_png or not single and not args.png:
                 return
-            folder = out_dir if single else _pictures_folder(out_dir, job.semantic)
+            folder = out_dir if single else job.pictures
             for kind, path in write_scan_pictures(folder, job.stem, scan.points, semantic, names, colors, gt=gt,
                                                   instances=instance, cameras=scan.cameras, extent=args.bev_extent,
                                                   resolution=args.bev_resolution, title=job.name).items():

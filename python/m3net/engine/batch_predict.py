@@ -105,7 +105,8 @@ class PredictionJob:
     index: int  # into the plan's source
     semantic: Path  # the semantic (or SemanticKITTI panoptic) file
     panoptic: Optional[Path] = None  # a format's separate instance file (nuScenes .npz), written with instances
-    stem: str = ""  # the scan's name in its files (pictures beside the prediction reuse it)
+    stem: str = ""  # the scan's name in its files (pictures reuse it)
+    pictures: Optional[Path] = None  # where its pictures go (OUT/pictures/..., the format decides)
 
     def outputs(self, with_instances: bool) -> list[Path]:
         return [self.semantic] + ([self.panoptic] if with_instances and self.panoptic is not None else [])
@@ -128,7 +129,8 @@ class SubmissionLayout:
     def job(self, index: int, key: FrameKey) -> PredictionJob:
         """The job of scan ``index`` of the plan's source, named ``key``."""
         paths = self.format.prediction_paths(self.out, key, self.split)
-        return PredictionJob(key.name, index, paths.semantic, paths.panoptic, key.stem)
+        pictures = self.format.pictures_folder(self.out / "pictures", key, self.split)
+        return PredictionJob(key.name, index, paths.semantic, paths.panoptic, key.stem, pictures)
 
     def write(self, job: PredictionJob, semantic: np.ndarray, instance: Optional[np.ndarray]) -> list[Path]:
         """Write one scan's files atomically; returns their paths."""

@@ -50,7 +50,8 @@ class FileFormat(ABC):
     - :meth:`file_key`: how a loose scan file is named in the outputs;
     - :meth:`labels_beside`: ground truth stored beside a loose scan file;
     - :meth:`prediction_paths` / :meth:`write_prediction` / :meth:`submission_files`: the
-      submission layout (where each scan's files go, their encoding, the extra files).
+      submission layout (where each scan's files go, their encoding, the extra files), and
+      :meth:`pictures_folder` where pictures of a scan go.
 
     Bad files raise :class:`~m3net.data.scan.DataFormatError` naming the file.
     """
@@ -110,6 +111,12 @@ class FileFormat(ABC):
         """Where the prediction of the scan ``key`` goes under ``out`` (``split``: the split of a
         dataset root, for formats whose submission layout names it)."""
         return PredictionPaths((out / key.group if key.group else out) / self.prediction_name(key.stem))
+
+    def pictures_folder(self, pictures: Path, key: FrameKey, split: Optional[str]) -> Path:
+        """Where pictures of the scan ``key`` go under the ``pictures`` folder: mirroring its
+        prediction's sub-folder, so two sequences sharing a frame number never overwrite each
+        other's pictures."""
+        return self.prediction_paths(pictures, key, split).semantic.parent
 
     def write_prediction(self, paths: PredictionPaths, semantic: np.ndarray, instance: Optional[np.ndarray],
                          dataset: str, label_map: LabelMap) -> list[Path]:

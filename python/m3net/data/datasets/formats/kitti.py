@@ -76,6 +76,10 @@ class KittiFormat(FileFormat):
             return PredictionPaths(out / self.prediction_name(key.stem))
         return PredictionPaths(out / "sequences" / key.group / "predictions" / self.prediction_name(key.stem))
 
+    def pictures_folder(self, pictures: Path, key: FrameKey, split: Optional[str]) -> Path:
+        """``sequences/XX`` (no ``predictions`` level: pictures are not part of the submission)."""
+        return pictures / "sequences" / key.group if key.group is not None else pictures
+
     def write_prediction(self, paths: PredictionPaths, semantic: np.ndarray, instance: Optional[np.ndarray],
                          dataset: str, label_map: LabelMap) -> list[Path]:
         """With instances and a uint32 ``.label``: the panoptic submission ``instance << 16 | raw id``."""

@@ -170,3 +170,19 @@ def test_a_registered_file_format_decides_where_batch_predictions_go(tmp_path):
     finally:
         DATASETS.pop("flatkitti_test", None)
         del FILE_FORMATS["flat_kitti_test"]
+
+
+def test_a_reader_names_its_frames_for_batch_prediction(tmp_path):
+    """ScanDataset.frame_key: a reader whose frames are files gets them named by file stem, in no
+    group (KITTI object keeps the default); SemanticKITTI names them <sequence>/<file> in the
+    sequence's group."""
+    from m3net.data.datasets import FrameKey, KittiObjectDataset, SemanticKITTIDataset
+
+    velodyne = tmp_path / "training" / "velodyne"
+    velodyne.mkdir(parents=True)
+    np.zeros((3, 4), np.float32).tofile(velodyne / "000007.bin")
+    assert KittiObjectDataset(tmp_path, "training").frame_key(0) == FrameKey("000007.bin", "000007", None)
+    sequence = tmp_path / "kitti" / "sequences" / "08" / "velodyne"
+    sequence.mkdir(parents=True)
+    np.zeros((3, 4), np.float32).tofile(sequence / "000003.bin")
+    assert SemanticKITTIDataset(tmp_path / "kitti", "val").frame_key(0) == FrameKey("08/000003.bin", "000003", "08")

@@ -375,12 +375,11 @@ inline void check_sparse_conv_inputs(const at::Tensor& feats, const at::Tensor& 
   }
 }
 
-// The output gradient of _sparse_conv_backward: [num_out, Cout] for weight [K, Cin, Cout].
-// Checked before check_sparse_conv_inputs, which reads grad_out.size(0) as num_out.
+// The output gradient of _sparse_conv_backward, after check_sparse_conv_inputs: [num_out, Cout]
+// for weight [K, Cin, Cout].
 inline void check_sparse_conv_grad_out(const at::Tensor& grad_out, const at::Tensor& weight, const char* op) {
-  check_dim(weight, 3, op, "weight");
-  TORCH_CHECK_VALUE(grad_out.dim() == 2 && grad_out.size(1) == weight.size(2), op,
-                    ": `grad_out` must be [num_out, Cout=", weight.size(2), "], got ", grad_out.sizes());
+  TORCH_CHECK_VALUE(grad_out.size(1) == weight.size(2), op, ": `grad_out` must be [num_out, Cout=", weight.size(2),
+                    "], got ", grad_out.sizes());
 }
 
 // ---- point-to-pixel projection -------------------------------------------------------------

@@ -100,7 +100,8 @@ def test_batch_prediction_semantickitti_sequence_layout_and_resume(run, tiny_run
 
 
 def test_batch_prediction_nuscenes_root_is_a_lidarseg_submission(run, tiny_run, tmp_path):
-    from m3net.engine.batch_predict import NUSCENES_SUBMISSION_META, plan_inputs, predict_jobs
+    from m3net.data.datasets.formats.nuscenes import NUSCENES_SUBMISSION_META
+    from m3net.engine.batch_predict import plan_inputs, predict_jobs
 
     root = _synthetic_root(run, "nuscenes")
     reader = run.setup.reader("nuscenes", "train")  # 3 scans: a batch of 2 and one of 1

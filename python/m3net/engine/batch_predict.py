@@ -52,14 +52,12 @@ import torch.utils.data
 from m3net._io import atomic_write_text
 from m3net._progress import format_seconds, progress
 from m3net.data.datasets import FrameKey, PredictionPaths, build_dataset, dataset_info, file_format, read_scan_file
-from m3net.data.datasets.formats.nuscenes import NUSCENES_SUBMISSION_META
 from m3net.data.labels import LabelMap, load_labelmaps
 from m3net.data.scan import DataFormatError, Scan, is_synthetic_path
 
 __all__ = [
     "BatchResult",
     "InputPlan",
-    "NUSCENES_SUBMISSION_META",
     "PredictionJob",
     "SubmissionLayout",
     "encode_semantic",

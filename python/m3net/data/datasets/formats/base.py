@@ -17,6 +17,7 @@ from ..common import FrameKey, scan_stem
 
 __all__ = ["FILE_FORMATS", "FileFormat", "PredictionPaths", "check_label_count", "save_array"]
 
+
 @dataclass(frozen=True)
 class PredictionPaths:
     """The files one scan's prediction becomes: the semantic (or SemanticKITTI panoptic) file and,

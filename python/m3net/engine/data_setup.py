@@ -206,8 +206,8 @@ def _ground_offsets(data_cfg: Mapping[str, Any], setup: DataSetup) -> tuple[dict
     ground = data_cfg.get("ground_alignment") or {"mode": "none"}
     mode = _ground_mode(data_cfg)
     if mode in ("none", "sensor_height") or ground.get("scope", "dataset") == "scan":
-        fixed = {name: scan_ground_alignment(data_cfg, name) for name in names}
-        return {name: offset for name, (offset, _) in fixed.items()}, scan_ground_alignment(data_cfg, names[0])[1]
+        offsets = {name: scan_ground_alignment(data_cfg, name)[0] for name in names}
+        return offsets, None if mode in ("none", "sensor_height") else mode
     offsets = {}
     for name in names:
         reader = setup.reader(name, data_cfg["train_split"])

@@ -126,8 +126,7 @@ std::tuple<at::Tensor, at::Tensor> sparse_conv_backward(
   // grad_out's rank first: its row count is the num_out the other checks compare against.
   check_dim(grad_out_in, 2, op, "grad_out");
   check_sparse_conv_inputs(feats_in, weight_in, pairs, layout, grad_out_in.size(0), identity_offset, op);
-  TORCH_CHECK_VALUE(grad_out_in.size(1) == weight_in.size(2), op,
-                    ": `grad_out` must be [num_out, Cout=", weight_in.size(2), "], got ", grad_out_in.sizes());
+  check_sparse_conv_grad_out(grad_out_in, weight_in, op);
   const auto feats = feats_in.contiguous();
   const auto weight = weight_in.contiguous();
   const auto grad_out = grad_out_in.to(feats.scalar_type()).contiguous();

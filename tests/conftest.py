@@ -78,6 +78,25 @@ def tiny_run_overrides(root: Path, *, num_train: int, half_extent: float, voxel:
     return overrides
 
 
+def training_step_record(model: torch.nn.Module, out: torch.Tensor, **extra_grads: torch.Tensor) -> tuple:
+    """``(output, gradients, buffers)`` of one step whose backward has run (for comparing two runs)."""
+    grads = {n: p.grad.clone() for n, p in model.named_parameters()}
+    grads.update({name: t.grad.clone() for name, t in extra_grads.items()})
+    return out.detach(), grads, {n: b.clone() for n, b in model.named_buffers()}
+
+
+def assert_same_training_step(first: tuple, second: tuple) -> None:
+    """Two :func:`training_step_record` results agree: output, every gradient, every buffer (the
+    running statistics updated exactly once), and some norm counted the step."""
+    (out0, grads0, stats0), (out1, grads1, stats1) = first, second
+    torch.testing.assert_close(out1, out0, rtol=0, atol=1e-10)
+    for name in grads0:
+        torch.testing.assert_close(grads1[name], grads0[name], rtol=1e-8, atol=1e-10, msg=name)
+    for name in stats0:
+        torch.testing.assert_close(stats1[name], stats0[name], rtol=0, atol=1e-12, msg=name)
+    assert any("num_batches_tracked" in n and int(b.sum()) > 0 for n, b in stats1.items())
+
+
 def randomise_norm_statistics(module: torch.nn.Module, seed: int = 0) -> None:
     """Random running statistics and affine parameters in every norm (eval-mode tests then see
     datasets' statistics differ)."""

@@ -20,7 +20,8 @@ from m3net.models.ptv2 import (
 )
 from m3net.models.ptv2 import Neighbourhood
 from m3net.sparse import SparseTensor
-from conftest import CUDA, randomise_norm_statistics, realdata_path, train_preset_two_iterations
+from conftest import (CUDA, assert_same_training_step, randomise_norm_statistics, realdata_path,
+                      train_preset_two_iterations, training_step_record)
 
 ops = m3net.ops
 
@@ -184,16 +185,8 @@ def test_checkpointed_blocks_give_the_same_step():
         torch.manual_seed(1)  # same stochastic-depth masks in both runs
         out = model(SparseTensor(coords, feats.double(), sample_domain=torch.tensor([0, 1]), voxel_size=voxel_size)).feats
         out.square().mean().backward()
-        stats = {n: b.clone() for n, b in model.named_buffers()}
-        grads = {n: p.grad.clone() for n, p in model.named_parameters()}
-        results.append((out.detach(), grads, stats))
-    (out0, grads0, stats0), (out1, grads1, stats1) = results
-    torch.testing.assert_close(out1, out0, rtol=0, atol=1e-10)
-    for name in grads0:
-        torch.testing.assert_close(grads1[name], grads0[name], rtol=1e-8, atol=1e-10, msg=name)
-    for name in stats0:
-        torch.testing.assert_close(stats1[name], stats0[name], rtol=0, atol=1e-12, msg=name)
-    assert any("num_batches_tracked" in n and int(b.sum()) > 0 for n, b in stats1.items())
+        results.append(training_step_record(model, out))
+    assert_same_training_step(*results)
 
 
 def test_samples_do_not_interact_and_decoupled_norms_route_per_dataset():

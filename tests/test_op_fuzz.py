@@ -446,7 +446,11 @@ def test_cuda_bad_indices_fail_cleanly(name, statement, message):
     assert leaves the CUDA context unusable)."""
     import os
 
-    script = PRELUDE + f"\ntry:\n    {statement}\n    torch.cuda.synchronize()\n    print('NO ERROR')\n" \
+    # cuBLAS is initialised before the bad launch, as in any run that reaches these ops: a handle
+    # created after the assert would be the first call to see the poisoned context and report
+    # CUBLAS_STATUS_INTERNAL_ERROR instead (the backward runs a bad gather before its first GEMM).
+    warm_cublas = "(torch.ones(2, 2, device='cuda') @ torch.ones(2, 2, device='cuda')).sum().item()"
+    script = PRELUDE + f"\n{warm_cublas}\ntry:\n    {statement}\n    torch.cuda.synchronize()\n    print('NO ERROR')\n" \
              f"except Exception as exc:\n    {REPORT_EXCEPTION}\n"
     for debug, expected_type, expected in (("0", "RuntimeError", "device-side assert"), ("1", "ValueError", message)):
         env = {**os.environ, "M3NET_CHECK_INDICES": debug}

@@ -160,6 +160,52 @@ def test_domain_aware_shapes_and_gradients():
         module(torch.randn(2, 5, 4, 4), torch.tensor([0, 1]))
 
 
+def test_residual_output_starts_as_the_cameras_own_features():
+    torch.manual_seed(3)
+    feats = torch.randn(5, 4, 6, 8)
+    domain = torch.tensor([0, 2, 2, 1, 0])
+    residual = DomainAwareFusion(channels=4, num_datasets=3, hidden=6, output="residual")
+    # F_vf = F~_v's own-dataset slot at initialisation, whatever the other slots hold
+    torch.testing.assert_close(residual(feats, domain), feats, rtol=0, atol=0)
+    pooled = DomainAwareFusion(channels=4, num_datasets=3, feature_hw=(3, 4), output="residual")
+    torch.testing.assert_close(pooled(feats, domain), torch.nn.functional.adaptive_avg_pool2d(feats, (3, 4)))
+    # the paper's output with the same weights except the zeroed last layer is MLP(...) alone, not F_v
+    literal = DomainAwareFusion(channels=4, num_datasets=3, hidden=6, output="mlp")
+    literal.load_state_dict(residual.state_dict())
+    torch.testing.assert_close(literal(feats, domain), torch.zeros_like(feats))
+    with torch.no_grad():  # once the correction is non-zero, residual = F_v + the literal module's output
+        residual.out[-1].weight.normal_()
+        residual.out[-1].bias.normal_()
+    literal.load_state_dict(residual.state_dict())
+    torch.testing.assert_close(residual(feats, domain), feats + literal(feats, domain))
+    with pytest.raises(ValueError, match="output must be one of"):
+        DomainAwareFusion(channels=4, num_datasets=3, output="identity")
+
+
+def test_residual_output_gradients():
+    torch.manual_seed(4)
+    module = DomainAwareFusion(channels=4, num_datasets=2, hidden=8, output="residual")
+    feats = torch.randn(3, 4, 5, 5, requires_grad=True)
+    domain = torch.tensor([0, 1, 1])
+    target = torch.randn(3, 4, 5, 5)
+    loss = (module(feats, domain) - target).pow(2).sum()
+    loss.backward()
+    grads = {name: p.grad for name, p in module.named_parameters()}
+    # at initialisation only the zeroed last layer learns; the rest sits behind its zero weight
+    assert grads["out.2.weight"].abs().sum() > 0 and grads["out.2.bias"].abs().sum() > 0
+    for name, grad in grads.items():
+        if not name.startswith("out.2."):
+            assert grad is not None and grad.abs().sum() == 0, name
+    torch.testing.assert_close(feats.grad, 2 * (feats - target))  # the identity path carries the image side
+    with torch.no_grad():  # one step on the last layer opens the path to every other parameter
+        for p in module.parameters():
+            p -= 0.1 * p.grad
+    module.zero_grad()
+    (module(feats, domain) - target).pow(2).sum().backward()
+    for name, p in module.named_parameters():
+        assert p.grad.abs().sum() > 0, name
+
+
 def test_builders_from_config():
     from m3net.config import load_config
 
@@ -172,6 +218,14 @@ def test_builders_from_config():
     fusion = build_domain_aware(cfg.domain_aware, channels=256, num_datasets=3)
     assert fusion.other_datasets == "mean" and fusion.softmax_over == "channels" and fusion.feature_hw is None
     assert fusion.gate[0].in_features == 768  # c_v = S * c
+    assert fusion.output == "mlp"  # base.yaml keeps the paper's eq. fea-forward2
+    for preset in ("m3net-df", "m3net", "m3net-full-panoptic", "quickstart-df", "quickstart-m3net"):
+        section = load_config(preset).feature_alignment.domain_aware
+        assert build_domain_aware(section, channels=8, num_datasets=3).output == "residual", preset
+    literal = load_config("m3net-df", ["feature_alignment.domain_aware.output=mlp"]).feature_alignment.domain_aware
+    assert build_domain_aware(literal, channels=8, num_datasets=3).output == "mlp"
+    with pytest.raises(Exception, match="expects one of mlp, residual"):
+        load_config("m3net-df", ["feature_alignment.domain_aware.output=identity"])
 
 
 def test_embed_2d_pca_and_tsne():

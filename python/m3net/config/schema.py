@@ -147,6 +147,7 @@ RULES: dict[str, Rule] = {
     "feature_alignment.projection.hidden": integer(1).or_null("one Linear layer"),
     "feature_alignment.domain_aware.other_datasets": one_of("mean", "zeros"),
     "feature_alignment.domain_aware.softmax_over": one_of("channels", "datasets"),
+    "feature_alignment.domain_aware.output": one_of("mlp", "residual"),
     "feature_alignment.domain_aware.reduction": integer(1),
     "feature_alignment.domain_aware.hidden": integer(1).or_null("c"),
     "feature_alignment.domain_aware.feature_hw": list_of(integer(1), length=2).or_null("the encoder's size"),

@@ -13,6 +13,13 @@ cameras:
 feature_alignment:
   enabled: true
   weights: {cma: 1.0, v2p: 1.0}
+  domain_aware:
+    # Departs from the paper's eq. fea-forward2 (F_vf = MLP(...), `output: mlp`): F_vf = the camera's
+    # own features F_v + MLP(...), the MLP's last layer zero-initialised, because the literal module
+    # starts nearly constant and L_v2p then pulls F_vf and F^_p onto one direction (SYNTHETIC oracle
+    # diagnostic, benchmarks/RESULTS.md "L_v2p without collapse": residual keeps F_vf's class
+    # information and aligns F^_p closer to F_v, but does not stop the drift). output=mlp restores the paper.
+    output: residual
 model:
   image_encoder:
     input_hw: [112, 208]

@@ -23,6 +23,16 @@ Design note -- what the paper leaves open, and what m3net does:
   channel over the S dataset slots instead (attention across datasets), the other plausible one.
 * **MLPs.** The two pooled branches are SE-style ``Linear(c_v, c_v/r) - ReLU - Linear(c_v/r, c_v)``
   with separate weights; the output MLP is per pixel (1x1 convolutions ``c_v -> hidden -> c``).
+* **The output, and why L_v2p alone can collapse.** Eq. fea-forward2 read literally (``output:
+  mlp``) is ``F_vf = MLP(sigmoid(F_m)·F~_v + F~_v)``. A freshly initialised MLP maps the stacked
+  maps to nearly one vector (its bias and the shared mean dominate: the cells' mean cosine to their
+  mean direction is ~0.95 on the synthetic oracle, against ~0.3 for F_v itself), and L_v2p trains
+  both F_vf and F^_p, so without L_cma the cheapest way to lower it is to pull both onto one
+  direction: the point features then learn nothing about the image. ``output: residual`` adds the
+  camera's own features: ``F_vf = F~_v[own slot] + MLP(...)`` with the MLP's last layer zero at
+  initialisation, so F_vf starts as F_v (class-informative, L_v2p = L_cma at step 0) and the
+  module learns a correction on top of it. A stop-gradient on F_vf instead would leave the module
+  untrained (L_v2p is its only loss) and F^_p pulled onto a fixed near-constant target.
 """
 from __future__ import annotations
 
@@ -36,6 +46,9 @@ __all__ = ["DomainAwareFusion", "ProjectionHead", "build_domain_aware", "build_p
 
 OTHER_DATASETS = ("mean", "zeros")
 SOFTMAX_OVER = ("channels", "datasets")
+# mlp: eq. fea-forward2 literally (F_vf = MLP(...)); residual: F_vf = own slot of F~_v + MLP(...), the
+# MLP's last layer zero-initialised (see the design note).
+OUTPUTS = ("mlp", "residual")
 
 
 class ProjectionHead(nn.Module):
@@ -92,35 +105,44 @@ def _squeeze_excite(channels: int, reduction: int) -> nn.Sequential:
 class DomainAwareFusion(nn.Module):
     """Domain-aware cross-modality module (eqs. fea-forward1/2): F_v, datasets -> F_vf ``[Kt, c, h, w]``.
 
-    ``F_m = MLP_a(GAP(F~_v)) · softmax(MLP_b(GAP(F~_v)))``; ``F_vf = MLP(sigmoid(F_m)·F~_v + F~_v)``.
+    ``F_m = MLP_a(GAP(F~_v)) · softmax(MLP_b(GAP(F~_v)))``; ``F_vf = MLP(sigmoid(F_m)·F~_v + F~_v)``
+    (``output="mlp"``, the paper's eq.) or ``F_v + MLP(...)`` with the MLP's last layer zero at
+    initialisation (``output="residual"``, so F_vf starts as the camera's own features F_v).
 
     Args:
         channels: c (the image encoder's ``out_channels``; also the projection head's output).
         num_datasets: S, the datasets of the run.
         other_datasets: ``mean | zeros`` (how F~_v's other-dataset slots are filled).
         softmax_over: ``channels | datasets``.
+        output: ``mlp | residual`` (see the module's design note).
         reduction: r of the pooled branches (c_v -> c_v / r -> c_v).
         hidden: width of the output MLP (default c).
         feature_hw: average-pool the maps to ``(h, w)`` first (None: keep the encoder's size).
     """
 
     def __init__(self, channels: int, num_datasets: int, other_datasets: str = "mean", softmax_over: str = "channels",
-                 reduction: int = 4, hidden: Optional[int] = None, feature_hw: Optional[Sequence[int]] = None):
+                 reduction: int = 4, hidden: Optional[int] = None, feature_hw: Optional[Sequence[int]] = None,
+                 output: str = "mlp"):
         super().__init__()
         if other_datasets not in OTHER_DATASETS:
             raise ValueError(f"other_datasets must be one of {OTHER_DATASETS}, got {other_datasets!r}")
         if softmax_over not in SOFTMAX_OVER:
             raise ValueError(f"softmax_over must be one of {SOFTMAX_OVER}, got {softmax_over!r}")
+        if output not in OUTPUTS:
+            raise ValueError(f"output must be one of {OUTPUTS}, got {output!r}")
         if channels <= 0 or num_datasets <= 0:
             raise ValueError(f"channels and num_datasets must be positive, got {channels}, {num_datasets}")
         self.channels, self.num_datasets = int(channels), int(num_datasets)
-        self.other_datasets, self.softmax_over = other_datasets, softmax_over
+        self.other_datasets, self.softmax_over, self.output = other_datasets, softmax_over, output
         self.feature_hw = None if feature_hw is None else (int(feature_hw[0]), int(feature_hw[1]))
         stacked = self.channels * self.num_datasets  # c_v
         hidden = int(hidden or self.channels)
         self.gate = _squeeze_excite(stacked, reduction)  # GAP -> MLP
         self.attention = _squeeze_excite(stacked, reduction)  # GAP -> MLP -> softmax
         self.out = nn.Sequential(nn.Conv2d(stacked, hidden, 1), nn.ReLU(inplace=True), nn.Conv2d(hidden, self.channels, 1))
+        if output == "residual":  # the correction starts at zero: F_vf = F_v at initialisation
+            nn.init.zeros_(self.out[-1].weight)
+            nn.init.zeros_(self.out[-1].bias)
 
     def modulation(self, stacked: Tensor) -> Tensor:
         """F_m ``[Kt, c_v]`` of eq. fea-forward1 from F~_v ``[Kt, c_v, h, w]``."""
@@ -144,7 +166,8 @@ class DomainAwareFusion(nn.Module):
         # its spread over the batch's cameras and channels says whether the module learnt to gate.
         self.last_gate_stats = {"domain_gate_mean": gate.detach().mean(), "domain_gate_std": gate.detach().std(unbiased=False)}
         gate = gate[:, :, None, None]
-        return self.out(gate * stacked + stacked)
+        fused = self.out(gate * stacked + stacked)
+        return features + fused if self.output == "residual" else fused
 
 
 def build_projection_head(cfg: Mapping[str, Any], in_channels: int, image_channels: int) -> ProjectionHead:
@@ -163,4 +186,5 @@ def build_domain_aware(cfg: Mapping[str, Any], channels: int, num_datasets: int)
         reduction=int(cfg.get("reduction", 4)),
         hidden=cfg.get("hidden"),
         feature_hw=cfg.get("feature_hw"),
+        output=str(cfg.get("output", "mlp")),
     )

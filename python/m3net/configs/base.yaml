@@ -218,8 +218,9 @@ feature_alignment:
     # F_vf: mlp = the paper's eq. fea-forward2, F_vf = MLP(sigmoid(F_m)·F~_v + F~_v) | residual =
     # F~_v's own-dataset slot (the camera's F_v) + that MLP, its last layer zero-initialised, so
     # F_vf starts as F_v. With mlp and no L_cma, L_v2p pulls F_vf and F^_p onto one direction;
-    # residual keeps F_vf class-informative and slows that drift but does not stop it (SYNTHETIC
-    # diagnostic, benchmarks/RESULTS.md "L_v2p without collapse"). The m3net-df presets set residual.
+    # residual starts F_vf class-informative and slows that drift but does not stop it (SYNTHETIC
+    # diagnostic, benchmarks/RESULTS.md "L_v2p collapse: residual output and stop-gradient").
+    # base keeps the paper's mlp; the m3net-df presets set residual.
     output: mlp
     reduction: 4           # pooled-branch MLPs: c_v -> c_v / reduction -> c_v
     hidden: null           # output MLP width (1x1 convs c_v -> hidden -> c); null = c

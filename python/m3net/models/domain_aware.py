@@ -31,8 +31,12 @@ Design note -- what the paper leaves open, and what m3net does:
   direction: the point features then learn nothing about the image. ``output: residual`` adds the
   camera's own features: ``F_vf = F~_v[own slot] + MLP(...)`` with the MLP's last layer zero at
   initialisation, so F_vf starts as F_v (class-informative, L_v2p = L_cma at step 0) and the
-  module learns a correction on top of it. A stop-gradient on F_vf instead would leave the module
-  untrained (L_v2p is its only loss) and F^_p pulled onto a fixed near-constant target.
+  module learns a correction on top of it. That slows the collapse but does not prevent it (the
+  correction can still add one shared vector; benchmarks/RESULTS.md, "L_v2p collapse: residual
+  output and stop-gradient"): only a target anchored to F_v (L_cma) keeps F^_p off the trivial
+  minimiser. A stop-gradient on F_vf is no alternative: L_v2p is the module's only loss, so the
+  module would stay at its initialisation (with ``mlp`` a near-constant target, with ``residual``
+  exactly F_v, i.e. L_cma again).
 """
 from __future__ import annotations
 

@@ -221,9 +221,9 @@ def test_builders_from_config():
     assert fusion.output == "mlp"  # base.yaml keeps the paper's eq. fea-forward2
     for preset in ("m3net-df", "m3net", "m3net-full-panoptic", "quickstart-df", "quickstart-m3net"):
         section = load_config(preset).feature_alignment.domain_aware
-        assert build_domain_aware(section, channels=8, num_datasets=3).output == "residual", preset
-    literal = load_config("m3net-df", ["feature_alignment.domain_aware.output=mlp"]).feature_alignment.domain_aware
-    assert build_domain_aware(literal, channels=8, num_datasets=3).output == "mlp"
+        assert build_domain_aware(section, channels=8, num_datasets=3).output == "mlp", preset
+    chosen = load_config("m3net-df", ["feature_alignment.domain_aware.output=residual"]).feature_alignment.domain_aware
+    assert build_domain_aware(chosen, channels=8, num_datasets=3).output == "residual"
     with pytest.raises(Exception, match="expects one of mlp, residual"):
         load_config("m3net-df", ["feature_alignment.domain_aware.output=identity"])
 

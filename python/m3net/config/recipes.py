@@ -20,9 +20,9 @@ overrides applied on top of any preset, before the user's own overrides::
 table made from a run can say which recipe ran (null: the preset's own settings).
 
 Everything else (AdamW 0.002 / 0.005, 50 epochs, flips, scale [0.9, 1.1], jitter) is shared.
-Neither recipe sets ``feature_alignment.domain_aware.output``: the m3net-df presets' ``residual``
-(F_vf = F_v + MLP, a departure from eq. fea-forward2, see m3net.models.domain_aware) stays under
-both; ``feature_alignment.domain_aware.output=mlp`` gives the paper's literal module.
+Neither recipe sets ``feature_alignment.domain_aware.output``: the presets' ``mlp`` (the paper's
+eq. fea-forward2) stays under both; ``feature_alignment.domain_aware.output=residual`` (F_vf = F_v +
+MLP, see m3net.models.domain_aware) is an option on top of either.
 """
 from __future__ import annotations
 

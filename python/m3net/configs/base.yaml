@@ -220,7 +220,7 @@ feature_alignment:
     # F_vf starts as F_v. With mlp and no L_cma, L_v2p pulls F_vf and F^_p onto one direction;
     # residual starts F_vf class-informative and slows that drift but does not stop it (SYNTHETIC
     # diagnostic, benchmarks/RESULTS.md "L_v2p collapse: residual output and stop-gradient").
-    # base keeps the paper's mlp; the m3net-df presets set residual.
+    # Every preset keeps the paper's mlp: residual's effect on mIoU is not measured yet.
     output: mlp
     reduction: 4           # pooled-branch MLPs: c_v -> c_v / reduction -> c_v
     hidden: null           # output MLP width (1x1 convs c_v -> hidden -> c); null = c

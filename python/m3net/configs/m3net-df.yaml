@@ -12,13 +12,3 @@ cameras:
 feature_alignment:
   enabled: true
   weights: {cma: 1.0, v2p: 1.0}
-  domain_aware:
-    # Departs from the paper's eq. fea-forward2 (F_vf = MLP(...), `output: mlp`): F_vf = the camera's
-    # own features F_v + MLP(...), the MLP's last layer zero-initialised, because the literal module
-    # starts nearly constant and L_v2p then pulls F_vf and F^_p onto one direction. On the SYNTHETIC
-    # oracle diagnostic (benchmarks/RESULTS.md, "L_v2p collapse: residual output and stop-gradient")
-    # residual leaves F^_p closer to the image features (cosine at the pairs after 60 steps without
-    # L_cma 0.27 vs -0.11) but does not stop F_vf and F^_p drifting onto one direction; L_cma (on
-    # here) is what anchors F^_p.
-    # output: mlp restores the paper's module.
-    output: residual

@@ -59,15 +59,15 @@ def main() -> None:
         for pad in [float(p) for p in args.pad_fractions.split(",")]:
             policy = kernel_map.SlotPolicy(pad_fraction=pad, row_align=8 if device.type == "cuda" else 1, small_rows=small)
             kernel_map.slot_policy = lambda _device, policy=policy: policy
+            made.clear()
+            kernel_map.pack_pairs = recording_pack  # every step builds the same maps: count the last step's
             try:
                 row = bench_one("minkunet", batch, device, args.precision == "amp", args.iters, args.warmup)
-                made.clear()
-                kernel_map.pack_pairs = recording_pack  # one more step, counting its maps' groups
-                bench_one("minkunet", batch, device, args.precision == "amp", 1, 0)
             finally:
                 kernel_map.pack_pairs = real_pack
                 kernel_map.slot_policy = default_policy
-            row = {"pad_fraction": pad, "small_rows": small, **count_groups(made), **row}
+            step_maps = made[-(len(made) // (args.iters + args.warmup)):]
+            row = {"pad_fraction": pad, "small_rows": small, **count_groups(step_maps), **row}
             rows.append(row)
             print(row, flush=True)
     env = environment()

@@ -261,11 +261,9 @@ def test_checkpointed_blocks_give_the_same_step():
 
 
 def test_checkpoint_is_a_config_key():
-    cfg = load_config("m3net-data-ptv3", ["model.backbone.ptv3.checkpoint=true", "model.backbone.ptv3.enc_channels=[8,16]",
-                                          "model.backbone.ptv3.enc_depths=[1,1]", "model.backbone.ptv3.enc_heads=[1,2]",
-                                          "model.backbone.ptv3.enc_patch_size=[16,16]", "model.backbone.ptv3.dec_channels=[8]",
-                                          "model.backbone.ptv3.dec_depths=[1]", "model.backbone.ptv3.dec_heads=[1]",
-                                          "model.backbone.ptv3.dec_patch_size=[16]"])
+    tiny = ["model.backbone.ptv3.enc_depths=[1, 1, 1]", "model.backbone.ptv3.enc_patch_size=[16, 16, 16]",
+            "model.backbone.ptv3.dec_depths=[1, 1]", "model.backbone.ptv3.dec_patch_size=[16, 16]"]
+    cfg = load_config("m3net-data-ptv3", ["model.backbone.ptv3.checkpoint=true", *TINY_PTV3, *tiny])
     model = build_model(cfg.model, torch.ones(3, 19, dtype=torch.bool))
     blocks = [b for stage in (*model.backbone.enc, *model.backbone.dec) for b in stage.blocks]
     assert blocks and all(b.checkpoint for b in blocks)

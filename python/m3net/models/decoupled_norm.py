@@ -23,10 +23,11 @@ from typing import Any, Callable, Iterator
 
 import torch
 import torch.distributed as dist
+import torch.utils.checkpoint
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-__all__ = ["DecoupledBatchNorm", "decoupled_norm_layer", "frozen_running_statistics", "recomputation_context"]
+__all__ = ["DecoupledBatchNorm", "decoupled_norm_layer", "frozen_running_statistics", "recompute_in_backward"]
 
 _frozen = threading.local()
 
@@ -45,10 +46,19 @@ def frozen_running_statistics() -> Iterator[None]:
         _frozen.depth = depth
 
 
-def recomputation_context() -> tuple[Any, Any]:
-    """``context_fn`` for ``torch.utils.checkpoint.checkpoint``: nothing around the first forward,
-    frozen running statistics around the recomputation (the momentum update happened once)."""
+def _recomputation_context() -> tuple[Any, Any]:
+    """Nothing around the first forward, frozen running statistics around the recomputation (the
+    norms' momentum update happened once already)."""
     return nullcontext(), frozen_running_statistics()
+
+
+def recompute_in_backward(module: nn.Module, fn: Callable[..., Any], *args: Any, enabled: bool = True) -> Any:
+    """``fn(*args)``, as activation checkpointing when ``enabled`` and ``module`` trains with grad:
+    only the inputs are kept and backward runs ``fn`` again, with the norms' running statistics
+    frozen. The RNG state is replayed, so dropout / drop-path draw the same masks."""
+    if enabled and module.training and torch.is_grad_enabled():
+        return torch.utils.checkpoint.checkpoint(fn, *args, use_reentrant=False, context_fn=_recomputation_context)
+    return fn(*args)
 
 
 def _statistics_frozen() -> bool:
@@ -186,9 +196,8 @@ class DecoupledBatchNorm(nn.Module):
                                       training=self.training, momentum=self.momentum, eps=self.eps))
         if self.training and update:
             with torch.no_grad():
-                present = torch.zeros(self.num_domains, dtype=torch.bool)
-                present[[d for d, _, _ in slices]] = True
-                self.num_batches_tracked += present.to(self.num_batches_tracked.device, non_blocking=True)
+                for d, _, _ in slices:
+                    self.num_batches_tracked[d] += 1
         return parts[0] if len(parts) == 1 else torch.cat(parts)
 
     def _normalize_routed(self, feats: Tensor, domain: Tensor, routing: Any = None) -> Tensor:

@@ -58,7 +58,6 @@ from __future__ import annotations
 from typing import Callable, NamedTuple, Sequence
 
 import torch
-import torch.utils.checkpoint
 from torch import Tensor, nn
 from torch.nn import functional as F
 
@@ -66,7 +65,7 @@ from m3net.ops import gather_neighbors, grid_pool, knn_query, pool_to_voxels, re
 
 from ..sparse import SparseBatchNorm, SparseTensor
 from .build import BACKBONES
-from .decoupled_norm import recomputation_context
+from .decoupled_norm import recompute_in_backward
 from .minkunet import count_parameters
 
 __all__ = ["PTV2_PRESETS", "GroupedVectorAttention", "PointTransformerV2", "count_parameters", "layer_shapes"]
@@ -253,11 +252,7 @@ class Block(nn.Module):
 
     def forward(self, points: Points, nbrs: Neighbourhood) -> Points:
         x, domain = points.feats, points.domain
-        if self.checkpoint and self.training and torch.is_grad_enabled():
-            out = torch.utils.checkpoint.checkpoint(self.residual, x, nbrs, domain, use_reentrant=False,
-                                                    context_fn=recomputation_context)
-        else:
-            out = self.residual(x, nbrs, domain)
+        out = recompute_in_backward(self, self.residual, x, nbrs, domain, enabled=self.checkpoint)
         return points.with_feats(F.relu(x + self.drop_path(out)))
 
 

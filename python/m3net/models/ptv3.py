@@ -40,7 +40,6 @@ from dataclasses import dataclass, field
 from typing import Callable, NamedTuple, Sequence
 
 import torch
-import torch.utils.checkpoint
 from torch import Tensor, nn
 from torch.nn import functional as F
 
@@ -49,7 +48,7 @@ from m3net.ops.serialization import ORDERS, patch_partition, sample_offsets, ser
 
 from ..sparse import SparseBatchNorm, SparseTensor, SubMConv3d
 from .build import BACKBONES
-from .decoupled_norm import recomputation_context
+from .decoupled_norm import recompute_in_backward
 from .minkunet import count_parameters
 from .ptv2 import DropPath, _rates
 
@@ -198,13 +197,7 @@ class Block(nn.Module):
         return feats + self.drop_path(self.mlp(_normed(self.norm2, x, feats)))
 
     def forward(self, x: SparseTensor, patches: Patches) -> SparseTensor:
-        if self.checkpoint and self.training and torch.is_grad_enabled():
-            # The RNG state is replayed, so drop-path draws the same masks in the recomputation.
-            feats = torch.utils.checkpoint.checkpoint(self.body, x.feats, x, patches, use_reentrant=False,
-                                                      context_fn=recomputation_context)
-        else:
-            feats = self.body(x.feats, x, patches)
-        return x.replace_feats(feats)
+        return x.replace_feats(recompute_in_backward(self, self.body, x.feats, x, patches, enabled=self.checkpoint))
 
 
 class Stage(nn.Module):

@@ -5,6 +5,11 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstring>
+#include <limits>
+#if defined(__SSE2__)
+#include <emmintrin.h>
+#endif
 #include <memory>
 #include <vector>
 
@@ -115,53 +120,6 @@ template <typename scalar_t>
   TORCH_CHECK(false, op, ": internal error: the fast pass flagged input that the exact check accepts");
 }
 
-// Per-chunk extent seen by pass 1 (min/max of p / size rather than of the integer index: floor
-// is monotonic, so floor(min q) == min floor(q), and minsd/maxsd are single instructions).
-struct Extent {
-  int64_t b_lo = INT64_MAX, b_hi = INT64_MIN;
-  double q_lo[3] = {HUGE_VAL, HUGE_VAL, HUGE_VAL}, q_hi[3] = {-HUGE_VAL, -HUGE_VAL, -HUGE_VAL};
-  bool bad = false;
-};
-
-// Pass 1 over rows [begin, end): fixed-layout packed keys into `out`; stops at the first bad row.
-template <typename scalar_t, bool kSharedSize>
-void voxel_keys_pass(const scalar_t* pts, int64_t s0, int64_t s1, const int64_t* bat, int64_t bs,
-                     const double* vs_ptr, int64_t num_samples, int64_t begin, int64_t end, uint64_t* out,
-                     Extent& ext) {
-  constexpr double lo = static_cast<double>(kCoordMin), hi = static_cast<double>(kCoordMax + 1);
-  const double v0 = vs_ptr[0], v1 = vs_ptr[1], v2 = vs_ptr[2];
-  int64_t b_lo = ext.b_lo, b_hi = ext.b_hi;
-  double qlo0 = ext.q_lo[0], qlo1 = ext.q_lo[1], qlo2 = ext.q_lo[2];
-  double qhi0 = ext.q_hi[0], qhi1 = ext.q_hi[1], qhi2 = ext.q_hi[2];
-  for (int64_t i = begin; i < end; ++i) {
-    const int64_t b = bat[i * bs];
-    if (static_cast<uint64_t>(b) >= static_cast<uint64_t>(num_samples)) {
-      ext.bad = true;
-      break;
-    }
-    const double* size = kSharedSize ? nullptr : vs_ptr + 3 * b;
-    const scalar_t* row = pts + i * s0;
-    // Division (not a reciprocal multiply) so the index equals floor(p / size) exactly. The range
-    // test also rejects NaN/inf, and comes before the float->int conversion (UB out of range).
-    const double q0 = static_cast<double>(row[0]) / (kSharedSize ? v0 : size[0]);
-    const double q1 = static_cast<double>(row[s1]) / (kSharedSize ? v1 : size[1]);
-    const double q2 = static_cast<double>(row[2 * s1]) / (kSharedSize ? v2 : size[2]);
-    if (!((q0 >= lo) & (q0 < hi) & (q1 >= lo) & (q1 < hi) & (q2 >= lo) & (q2 < hi))) {
-      ext.bad = true;
-      break;
-    }
-    b_lo = std::min(b_lo, b);
-    b_hi = std::max(b_hi, b);
-    qlo0 = std::min(qlo0, q0), qhi0 = std::max(qhi0, q0);
-    qlo1 = std::min(qlo1, q1), qhi1 = std::max(qhi1, q1);
-    qlo2 = std::min(qlo2, q2), qhi2 = std::max(qhi2, q2);
-    out[i] = static_cast<uint64_t>(pack_key(b, floor_to_int(q0), floor_to_int(q1), floor_to_int(q2)));
-  }
-  ext.b_lo = b_lo, ext.b_hi = b_hi;
-  ext.q_lo[0] = qlo0, ext.q_lo[1] = qlo1, ext.q_lo[2] = qlo2;
-  ext.q_hi[0] = qhi0, ext.q_hi[1] = qhi1, ext.q_hi[2] = qhi2;
-}
-
 // Sort element layouts. Packed: one uint64 = dense key << index_bits | point index (the common
 // case). Pair: {key, index} for keys too wide to share a word with the index.
 struct PackedLayout {
@@ -190,6 +148,317 @@ struct DenseKey {
   int bits;
 };
 
+// Pass 1's result for one chunk of rows: the range of batch indices and whether any row is bad
+// (batch index out of range or a NaN coordinate; out-of-range coordinates show in the boxes).
+struct ChunkExtent {
+  int64_t b_lo = INT64_MAX, b_hi = INT64_MIN;
+  bool bad = false;
+};
+
+// Bounding box of raw point coordinates. Division by a positive size and rounding are both
+// monotonic, so floor(lo / size) and floor(hi / size) bound every point's voxel index exactly:
+// the box alone decides the dense key layout and whether any index leaves the key range.
+struct Box {
+  double lo[3] = {HUGE_VAL, HUGE_VAL, HUGE_VAL}, hi[3] = {-HUGE_VAL, -HUGE_VAL, -HUGE_VAL};
+};
+
+// `a < m ? a : m` (not std::min) so a NaN never replaces the running bound; NaNs are flagged apart.
+inline void widen(Box& box, double p0, double p1, double p2) {
+  box.lo[0] = p0 < box.lo[0] ? p0 : box.lo[0], box.hi[0] = p0 > box.hi[0] ? p0 : box.hi[0];
+  box.lo[1] = p1 < box.lo[1] ? p1 : box.lo[1], box.hi[1] = p1 > box.hi[1] ? p1 : box.hi[1];
+  box.lo[2] = p2 < box.lo[2] ? p2 : box.lo[2], box.hi[2] = p2 > box.hi[2] ? p2 : box.hi[2];
+}
+
+// Pass 1 over rows [begin, end): the batch range, one box (shared size) or one box per sample
+// (`boxes[b]`), and the bad flag; stops at the first bad batch index. Reads the points, writes
+// nothing per point.
+template <typename scalar_t, bool kSharedSize>
+void extent_pass(const scalar_t* pts, int64_t s0, int64_t s1, const int64_t* bat, int64_t bs, int64_t num_samples,
+                 int64_t begin, int64_t end, Box* boxes, ChunkExtent& ext) {
+  int64_t b_lo = INT64_MAX, b_hi = INT64_MIN;
+  bool nan = false;
+  Box shared = boxes[0];
+  for (int64_t i = begin; i < end; ++i) {
+    const int64_t b = bat[i * bs];
+    if (static_cast<uint64_t>(b) >= static_cast<uint64_t>(num_samples)) {
+      ext.bad = true;
+      break;
+    }
+    b_lo = std::min(b_lo, b);
+    b_hi = std::max(b_hi, b);
+    const scalar_t* row = pts + i * s0;
+    const double p0 = static_cast<double>(row[0]), p1 = static_cast<double>(row[s1]),
+                 p2 = static_cast<double>(row[2 * s1]);
+    nan |= (p0 != p0) | (p1 != p1) | (p2 != p2);
+    widen(kSharedSize ? shared : boxes[b], p0, p1, p2);
+  }
+  if (kSharedSize) boxes[0] = shared;
+  ext.b_lo = b_lo, ext.b_hi = b_hi;
+  ext.bad |= nan;
+}
+
+// Min, max and a NaN detector over 12 lanes of scalar_t, in SSE2 registers where available.
+template <typename scalar_t>
+struct LaneBounds {
+  static constexpr int kLanes = 12;
+  scalar_t lo[kLanes], hi[kLanes], poison[kLanes];  // poison: NaN once any value was NaN or infinite
+  LaneBounds() {
+    for (int l = 0; l < kLanes; ++l) lo[l] = std::numeric_limits<scalar_t>::infinity(), hi[l] = -lo[l], poison[l] = 0;
+  }
+  // Adds `blocks` consecutive blocks of kLanes values each.
+  void add_blocks(const scalar_t* flat, int64_t blocks);
+};
+
+#if defined(__SSE2__)
+template <typename scalar_t, typename V, int kWidth, typename Load, typename Min, typename Max, typename Poison,
+          typename Store>
+inline void sse_bounds(LaneBounds<scalar_t>& lb, const scalar_t* flat, int64_t blocks, const Load& load,
+                       const Min& vmin, const Max& vmax, const Poison& vpoison, const Store& store) {
+  constexpr int kVecs = LaneBounds<scalar_t>::kLanes / kWidth;
+  V lo[kVecs], hi[kVecs], poison[kVecs];
+  for (int k = 0; k < kVecs; ++k) lo[k] = load(lb.lo + k * kWidth), hi[k] = load(lb.hi + k * kWidth), poison[k] = load(lb.poison + k * kWidth);
+  for (int64_t blk = 0; blk < blocks; ++blk, flat += LaneBounds<scalar_t>::kLanes) {
+    for (int k = 0; k < kVecs; ++k) {
+      const V v = load(flat + k * kWidth);
+      lo[k] = vmin(v, lo[k]);  // minps keeps the second operand when the first is NaN
+      hi[k] = vmax(v, hi[k]);
+      poison[k] = vpoison(v, poison[k]);
+    }
+  }
+  for (int k = 0; k < kVecs; ++k) store(lb.lo + k * kWidth, lo[k]), store(lb.hi + k * kWidth, hi[k]), store(lb.poison + k * kWidth, poison[k]);
+}
+template <>
+void LaneBounds<float>::add_blocks(const float* flat, int64_t blocks) {
+  const __m128 zero = _mm_setzero_ps();
+  sse_bounds<float, __m128, 4>(
+      *this, flat, blocks, [](const float* p) { return _mm_loadu_ps(p); }, [](__m128 a, __m128 b) { return _mm_min_ps(a, b); },
+      [](__m128 a, __m128 b) { return _mm_max_ps(a, b); },
+      [zero](__m128 v, __m128 acc) { return _mm_add_ps(acc, _mm_mul_ps(v, zero)); },
+      [](float* p, __m128 v) { _mm_storeu_ps(p, v); });
+}
+template <>
+void LaneBounds<double>::add_blocks(const double* flat, int64_t blocks) {
+  const __m128d zero = _mm_setzero_pd();
+  sse_bounds<double, __m128d, 2>(
+      *this, flat, blocks, [](const double* p) { return _mm_loadu_pd(p); },
+      [](__m128d a, __m128d b) { return _mm_min_pd(a, b); }, [](__m128d a, __m128d b) { return _mm_max_pd(a, b); },
+      [zero](__m128d v, __m128d acc) { return _mm_add_pd(acc, _mm_mul_pd(v, zero)); },
+      [](double* p, __m128d v) { _mm_storeu_pd(p, v); });
+}
+#else
+template <typename scalar_t>
+void LaneBounds<scalar_t>::add_blocks(const scalar_t* flat, int64_t blocks) {
+  for (int64_t blk = 0; blk < blocks; ++blk, flat += kLanes) {
+    for (int l = 0; l < kLanes; ++l) {
+      const scalar_t v = flat[l];
+      lo[l] = v < lo[l] ? v : lo[l];
+      hi[l] = v > hi[l] ? v : hi[l];
+      poison[l] += v * scalar_t(0);
+    }
+  }
+}
+#endif
+
+// Pass 1 for a shared size and rows of kPeriod contiguous values (x, y, z[, one more]): the batch
+// range (its bounds are the whole batch check), then the points as one flat array in blocks of
+// 12 values, where lane l always holds column l % kPeriod.
+template <typename scalar_t, int kPeriod>
+void extent_pass_rows(const scalar_t* pts, const int64_t* bat, int64_t bs, int64_t num_samples, int64_t begin,
+                      int64_t end, Box& box, ChunkExtent& ext) {
+  // Two accumulators each: independent compare chains.
+  int64_t lo0 = INT64_MAX, lo1 = INT64_MAX, hi0 = INT64_MIN, hi1 = INT64_MIN;
+  int64_t i = begin;
+  for (; i + 1 < end; i += 2) {
+    const int64_t b0 = bat[i * bs], b1 = bat[(i + 1) * bs];
+    lo0 = b0 < lo0 ? b0 : lo0, hi0 = b0 > hi0 ? b0 : hi0;
+    lo1 = b1 < lo1 ? b1 : lo1, hi1 = b1 > hi1 ? b1 : hi1;
+  }
+  if (i < end) lo0 = std::min(lo0, bat[i * bs]), hi0 = std::max(hi0, bat[i * bs]);
+  const int64_t b_lo = std::min(lo0, lo1), b_hi = std::max(hi0, hi1);
+
+  LaneBounds<scalar_t> lanes;
+  constexpr int kLanes = LaneBounds<scalar_t>::kLanes;
+  static_assert(kLanes % kPeriod == 0);
+  constexpr int64_t kRowsPerBlock = kLanes / kPeriod;
+  const int64_t blocks = (end - begin) / kRowsPerBlock;
+  lanes.add_blocks(pts + begin * kPeriod, blocks);
+  bool poisoned = false;
+  for (int l = 0; l < kLanes; ++l) {
+    const int axis = l % kPeriod;
+    if (axis >= 3) continue;  // the column after x, y, z (e.g. intensity) is not looked at
+    box.lo[axis] = std::min(box.lo[axis], static_cast<double>(lanes.lo[l]));
+    box.hi[axis] = std::max(box.hi[axis], static_cast<double>(lanes.hi[l]));
+    poisoned |= lanes.poison[l] != lanes.poison[l];
+  }
+  for (int64_t r = begin + blocks * kRowsPerBlock; r < end; ++r) {
+    const scalar_t* row = pts + r * kPeriod;
+    const double p0 = static_cast<double>(row[0]), p1 = static_cast<double>(row[1]), p2 = static_cast<double>(row[2]);
+    poisoned |= !(std::isfinite(p0) && std::isfinite(p1) && std::isfinite(p2));
+    widen(box, p0, p1, p2);
+  }
+  ext.b_lo = b_lo, ext.b_hi = b_hi;
+  // Infinite values are in the box and fail the range test anyway; flagging them here as well
+  // only sends them to the exact re-scan sooner.
+  ext.bad = b_lo < 0 || b_hi >= num_samples || poisoned;
+}
+
+// Pass 2 turns each coordinate into its field of the dense key without a division:
+//   q = p * (1 / size) is within 2^-36 of p / size (|q| < 2^16, two roundings of 2^-53 each),
+//   and adding kFixedPointBias - min to q (a double in [2^32, 2^33), whose ulp is 2^-20) leaves
+//   q - min rounded to a multiple of 2^-20 in the low mantissa bits: a fixed-point number whose
+//   integer part is the field and whose fraction tells how close q is to a voxel boundary.
+// A fraction of at least 2 and at most 2^20 - 2 units puts q more than 2^-20 away from every
+// integer (whatever the rounding mode), so floor(p / size) has the same integer part; rows with
+// a fraction nearer a boundary (about 3 in a million of random points) redo the exact division.
+constexpr int kFracBits = 20;
+constexpr double kFixedPointBias = 1.5 * static_cast<double>(int64_t(1) << (52 - kFracBits));
+constexpr int64_t kFracMask = (int64_t(1) << kFracBits) - 1;
+
+inline int64_t fixed_point(double q, double biased_min) {
+  const double y = q + biased_min;
+  int64_t bits, bias_bits;
+  std::memcpy(&bits, &y, sizeof bits);
+  std::memcpy(&bias_bits, &kFixedPointBias, sizeof bias_bits);
+  return bits - bias_bits;
+}
+
+inline bool near_boundary(int64_t fixed) { return ((fixed + 1) & kFracMask) <= 2; }
+
+// Pass 2 over rows [begin, end) (all validated by pass 1): each row's dense key, handed to
+// emit(row, key). `recip` holds 1 / size (per sample unless shared), or zeros when some
+// reciprocal is not a normal double (that breaks the 2^-36 bound): then every row lands on a
+// boundary and divides. Returns the OR of each field's offsets so the caller can confirm that
+// they fit their widths.
+struct FieldSpan {
+  uint64_t b = 0, x = 0, y = 0, z = 0;
+};
+template <typename scalar_t, bool kSharedSize, typename Emit>
+FieldSpan key_pass(const scalar_t* pts, int64_t s0, int64_t s1, const int64_t* bat, int64_t bs, const double* sizes,
+                   const double* recip, const DenseKey& dk, int64_t begin, int64_t end, const Emit& emit) {
+  const double v0 = sizes[0], v1 = sizes[1], v2 = sizes[2];
+  const double r0 = recip[0], r1 = recip[1], r2 = recip[2];
+  const int64_t b_min = dk.min[0], x_min = dk.min[1], y_min = dk.min[2], z_min = dk.min[3];
+  // Exact: integers below 2^33.
+  const double mx = kFixedPointBias - static_cast<double>(x_min), my = kFixedPointBias - static_cast<double>(y_min),
+               mz = kFixedPointBias - static_cast<double>(z_min);
+  const int sb = dk.shift[0], sx = dk.shift[1], sy = dk.shift[2];
+  FieldSpan span;
+  for (int64_t i = begin; i < end; ++i) {
+    const int64_t b = bat[i * bs];
+    const double* size = kSharedSize ? nullptr : sizes + 3 * b;
+    const double* rs = kSharedSize ? nullptr : recip + 3 * b;
+    const scalar_t* row = pts + i * s0;
+    const double p0 = static_cast<double>(row[0]), p1 = static_cast<double>(row[s1]),
+                 p2 = static_cast<double>(row[2 * s1]);
+    const int64_t f0 = fixed_point(p0 * (kSharedSize ? r0 : rs[0]), mx);
+    const int64_t f1 = fixed_point(p1 * (kSharedSize ? r1 : rs[1]), my);
+    const int64_t f2 = fixed_point(p2 * (kSharedSize ? r2 : rs[2]), mz);
+    uint64_t fx = static_cast<uint64_t>(f0 >> kFracBits), fy = static_cast<uint64_t>(f1 >> kFracBits),
+             fz = static_cast<uint64_t>(f2 >> kFracBits);
+    if (near_boundary(f0) | near_boundary(f1) | near_boundary(f2)) {
+      fx = static_cast<uint64_t>(floor_to_int(p0 / (kSharedSize ? v0 : size[0])) - x_min);
+      fy = static_cast<uint64_t>(floor_to_int(p1 / (kSharedSize ? v1 : size[1])) - y_min);
+      fz = static_cast<uint64_t>(floor_to_int(p2 / (kSharedSize ? v2 : size[2])) - z_min);
+    }
+    const uint64_t fb = static_cast<uint64_t>(b - b_min);
+    span.b |= fb, span.x |= fx, span.y |= fy, span.z |= fz;
+    emit(i, fb << sb | fx << sx | fy << sy | fz);
+  }
+  return span;
+}
+
+#if defined(__SSE2__)
+// 12 consecutive values as 6 pairs of doubles.
+inline void load_pairs(const float* p, __m128d out[6]) {
+  for (int k = 0; k < 3; ++k) {
+    const __m128 v = _mm_loadu_ps(p + 4 * k);
+    out[2 * k] = _mm_cvtps_pd(v);
+    out[2 * k + 1] = _mm_cvtps_pd(_mm_movehl_ps(v, v));
+  }
+}
+inline void load_pairs(const double* p, __m128d out[6]) {
+  for (int k = 0; k < 6; ++k) out[k] = _mm_loadu_pd(p + 2 * k);
+}
+
+// key_pass for a shared size and rows of kPeriod contiguous values, the arithmetic in SSE2 over
+// blocks of 12 values (lane l holds column l % kPeriod): fixed point, boundary test and field
+// per lane, so only the key assembly is per row. A block with any row near a boundary, and the
+// last few rows, go through key_pass itself.
+template <typename scalar_t, int kPeriod, typename Emit>
+FieldSpan key_pass_rows(const scalar_t* pts, const int64_t* bat, int64_t bs, const double* sizes, const double* recip,
+                        const DenseKey& dk, int64_t begin, int64_t end, const Emit& emit) {
+  constexpr int kLanes = 12, kRowsPerBlock = kLanes / kPeriod;
+  alignas(16) double scale[kLanes], bias[kLanes];
+  alignas(16) int64_t keep[kLanes];
+  int used_lanes = 0;
+  for (int l = 0; l < kLanes; ++l) {
+    const int axis = l % kPeriod;
+    const bool used = axis < 3;  // a fourth column (e.g. intensity) is computed on, then dropped
+    scale[l] = used ? recip[axis] : 0.0;
+    bias[l] = kFixedPointBias - (used ? static_cast<double>(dk.min[axis + 1]) : 0.0);
+    keep[l] = used ? -1 : 0;
+    used_lanes |= static_cast<int>(used) << l;
+  }
+  __m128d vscale[6], vbias[6];
+  __m128i vkeep[6], vspan[6];
+  for (int k = 0; k < 6; ++k) {
+    vscale[k] = _mm_load_pd(scale + 2 * k), vbias[k] = _mm_load_pd(bias + 2 * k);
+    vkeep[k] = _mm_load_si128(reinterpret_cast<const __m128i*>(keep + 2 * k));
+    vspan[k] = _mm_setzero_si128();
+  }
+  int64_t bias_bits;
+  std::memcpy(&bias_bits, &kFixedPointBias, sizeof bias_bits);
+  const __m128i vbias_bits = _mm_set1_epi64x(bias_bits), one = _mm_set1_epi64x(1), three = _mm_set1_epi64x(3),
+                frac_mask = _mm_set1_epi64x(kFracMask);
+  const int64_t b_min = dk.min[0];
+  const int sb = dk.shift[0], sx = dk.shift[1], sy = dk.shift[2];
+  FieldSpan span;
+  alignas(16) uint64_t field[kLanes];
+  const int64_t blocks = (end - begin) / kRowsPerBlock;
+  for (int64_t blk = 0; blk < blocks; ++blk) {
+    const int64_t first = begin + blk * kRowsPerBlock;
+    __m128d p[6];
+    load_pairs(pts + first * kPeriod, p);
+    int near = 0;
+    __m128i f[6];
+    for (int k = 0; k < 6; ++k) {
+      const __m128d y = _mm_add_pd(_mm_mul_pd(p[k], vscale[k]), vbias[k]);
+      const __m128i fixed = _mm_sub_epi64(_mm_castpd_si128(y), vbias_bits);
+      // ((fixed + 1) & mask) - 3 is negative exactly when the fraction is within 2 units of 0 or 1.
+      const __m128i test = _mm_sub_epi64(_mm_and_si128(_mm_add_epi64(fixed, one), frac_mask), three);
+      near |= _mm_movemask_pd(_mm_castsi128_pd(test)) << (2 * k);
+      f[k] = _mm_and_si128(_mm_srli_epi64(fixed, kFracBits), vkeep[k]);
+    }
+    if (near & used_lanes) {
+      const FieldSpan s = key_pass<scalar_t, true>(pts, kPeriod, 1, bat, bs, sizes, recip, dk, first,
+                                                   first + kRowsPerBlock, emit);
+      span.b |= s.b, span.x |= s.x, span.y |= s.y, span.z |= s.z;
+      continue;
+    }
+    for (int k = 0; k < 6; ++k) {
+      vspan[k] = _mm_or_si128(vspan[k], f[k]);
+      _mm_store_si128(reinterpret_cast<__m128i*>(field + 2 * k), f[k]);
+    }
+    for (int j = 0; j < kRowsPerBlock; ++j) {
+      const int64_t i = first + j;
+      const uint64_t fb = static_cast<uint64_t>(bat[i * bs] - b_min);
+      span.b |= fb;
+      emit(i, fb << sb | field[j * kPeriod] << sx | field[j * kPeriod + 1] << sy | field[j * kPeriod + 2]);
+    }
+  }
+  alignas(16) uint64_t lane_span[kLanes];
+  for (int k = 0; k < 6; ++k) _mm_store_si128(reinterpret_cast<__m128i*>(lane_span + 2 * k), vspan[k]);
+  for (int l = 0; l < kLanes; ++l) {
+    const int axis = l % kPeriod;
+    (axis == 0 ? span.x : axis == 1 ? span.y : axis == 2 ? span.z : span.b) |= lane_span[l];  // lane 3: zero
+  }
+  const FieldSpan s = key_pass<scalar_t, true>(pts, kPeriod, 1, bat, bs, sizes, recip, dk,
+                                               begin + blocks * kRowsPerBlock, end, emit);
+  span.b |= s.b, span.x |= s.x, span.y |= s.y, span.z |= s.z;
+  return span;
+}
+#endif
+
 constexpr int kMaxDigitBits = 12;        // LSD histograms of <= 4096 counters stay in L1
 constexpr int64_t kInsertionSortMax = 32;
 
@@ -210,7 +479,7 @@ DigitPlan plan_digits(int bits, int64_t n) {
 
 // Adds e's digits to the per-digit histograms (unrolled for the usual 1-4 digits).
 template <int kDigits, typename L>
-inline void count_digits(const L& lay, typename L::Elem e, const DigitPlan& plan, uint32_t* hist) {
+inline void count_digits(const L& lay, typename L::Elem e, const DigitPlan plan, uint32_t* hist) {
   const uint64_t mask = (uint64_t(1) << plan.digit_bits) - 1;
   const uint64_t k = lay.key_bits_from(e, 0);
   if constexpr (kDigits > 0) {
@@ -289,23 +558,16 @@ void sort_bucket(const L& lay, typename L::Elem* data, typename L::Elem* tmp, in
   if (result != data) std::copy(result, result + n, data);
 }
 
-template <typename L>
-// Passes 2-5. `elems` may alias `fixed_keys` (pass 2 is element-wise); the sorted points end up in
-// `sorted`, so point2voxel (written in pass 5 in point order) may alias `fixed_keys`/`elems`, and
-// (packed layout) point_order may alias `sorted`: each entry is read before it is overwritten.
-void sort_and_emit(const L& lay, const DenseKey& dk, int64_t n, int64_t num_chunks, const uint64_t* fixed_keys,
+// Passes 2-5. fill(begin, end, emit) runs pass 2 over rows [begin, end), calling emit(row, dense
+// key) per row. The sorted points end up in `sorted`, so point2voxel (written in pass 5 in point
+// order) may alias `elems`, and (packed layout) point_order may alias `sorted`: each entry is read
+// before it is overwritten.
+template <typename L, typename Fill>
+void sort_and_emit(const L& lay, const DenseKey& dk, int64_t n, int64_t num_chunks, const Fill& fill,
                    typename L::Elem* elems, typename L::Elem* sorted, int64_t* p2v_ptr, int64_t* order_ptr,
                    at::Tensor& coords, at::Tensor& counts, const at::TensorOptions& long_opts,
                    const at::TensorOptions& int_opts) {
   using Elem = typename L::Elem;
-  const uint64_t field_min = static_cast<uint64_t>(
-      pack_key(dk.min[0], dk.min[1], dk.min[2], dk.min[3]));  // every field >= its min: no borrows
-  // Fixed-layout key -> dense key: each field minus its minimum, packed into its bit range.
-  auto dense_key = [&, s0 = dk.shift[0], s1 = dk.shift[1], s2 = dk.shift[2]](int64_t i) {
-    const uint64_t f = fixed_keys[i] - field_min;
-    return (f >> 48) << s0 | ((f >> 32) & 0xFFFF) << s1 | ((f >> 16) & 0xFFFF) << s2 | (f & 0xFFFF);
-  };
-
   std::vector<int64_t> bucket_begin, bucket_voxels;
   int64_t tasks = 1;
   std::vector<int64_t> task_begin;
@@ -316,11 +578,12 @@ void sort_and_emit(const L& lay, const DenseKey& dk, int64_t n, int64_t num_chun
     std::vector<uint32_t> hist(static_cast<size_t>(std::max(plan.digits, 1)) << plan.digit_bits, 0u);
     Elem* first = plan.digits % 2 == 0 ? sorted : elems;
     dispatch_digits(plan, [&](auto kDigits) {
-      for (int64_t i = 0; i < n; ++i) {
-        const Elem e = lay.make(dense_key(i), static_cast<uint64_t>(i));
+      uint32_t* h = hist.data();
+      fill(0, n, [&](int64_t i, uint64_t key) {
+        const Elem e = lay.make(key, static_cast<uint64_t>(i));
         first[i] = e;
-        count_digits<kDigits()>(lay, e, plan, hist.data());
-      }
+        count_digits<kDigits()>(lay, e, plan, h);
+      });
     });
     radix_passes(lay, first, first == sorted ? elems : sorted, n, plan, hist.data(), /*skip_constant=*/false);
     int64_t heads = 1;
@@ -334,15 +597,14 @@ void sort_and_emit(const L& lay, const DenseKey& dk, int64_t n, int64_t num_chun
     const int top_bits = std::min(dk.bits, bit_width(static_cast<uint64_t>(at::get_num_threads()) * 64));
     const int inner_bits = dk.bits - top_bits;
     const int64_t num_buckets = int64_t(1) << top_bits;
-    // Pass 2: elements in place + per-chunk histogram of the top bits.
+    // Pass 2: elements + per-chunk histogram of the top bits.
     std::vector<int64_t> offset(num_chunks * num_buckets, 0);
     for_each_chunk(n, num_chunks, [&](int64_t c, int64_t begin, int64_t end) {
       int64_t* h = offset.data() + c * num_buckets;
-      for (int64_t i = begin; i < end; ++i) {
-        const uint64_t key = dense_key(i);
+      fill(begin, end, [&](int64_t i, uint64_t key) {
         elems[i] = lay.make(key, static_cast<uint64_t>(i));
         ++h[key >> inner_bits];
-      }
+      });
     });
     // Bucket start positions; chunk c's rows of bucket d follow chunk c-1's (a stable partition).
     bucket_begin.assign(num_buckets + 1, 0);
@@ -402,28 +664,29 @@ void sort_and_emit(const L& lay, const DenseKey& dk, int64_t n, int64_t num_chun
                    mz = (uint64_t(1) << dk.width[3]) - 1;
     const int64_t b0 = dk.min[0], x0 = dk.min[1], y0 = dk.min[2], z0 = dk.min[3];
     const int64_t first = bucket_begin[task_begin[tb]], last = bucket_begin[task_begin[te]];
+    if (first == last) return;
+    // Branch-free: about one point in four repeats the previous voxel, in no predictable pattern,
+    // so every point rewrites its voxel's row and count (the last write is the right one).
     int64_t vid = bucket_voxels[task_begin[tb]] - 1;
     int64_t run_start = first;
-    uint64_t prev = 0;
+    uint64_t prev = ~lay.key(sorted[first]);
     for (int64_t i = first; i < last; ++i) {
       const Elem e = sorted[i];
       const uint64_t key = lay.key(e);
-      if (i == first || key != prev) {
-        if (i != first) counts_ptr[vid] = i - run_start;
-        ++vid;
-        run_start = i;
-        prev = key;
-        int32_t* c = coords_ptr + 4 * vid;
-        c[0] = static_cast<int32_t>((key >> sb) + b0);  // b is the top field: no mask
-        c[1] = static_cast<int32_t>(((key >> sx) & mx) + x0);
-        c[2] = static_cast<int32_t>(((key >> sy) & my) + y0);
-        c[3] = static_cast<int32_t>((key & mz) + z0);
-      }
+      const bool head = key != prev;
+      vid += head;
+      run_start = head ? i : run_start;
+      prev = key;
+      int32_t* c = coords_ptr + 4 * vid;
+      c[0] = static_cast<int32_t>((key >> sb) + b0);  // b is the top field: no mask
+      c[1] = static_cast<int32_t>(((key >> sx) & mx) + x0);
+      c[2] = static_cast<int32_t>(((key >> sy) & my) + y0);
+      c[3] = static_cast<int32_t>((key & mz) + z0);
+      counts_ptr[vid] = i + 1 - run_start;
       const uint64_t point = lay.index(e);
       p2v_ptr[point] = vid;
       order_ptr[i] = static_cast<int64_t>(point);
     }
-    if (last > first) counts_ptr[vid] = last - run_start;
   });
 }
 
@@ -449,34 +712,52 @@ VoxelizeOutput voxelize_cpu_impl(const at::Tensor& points, const at::Tensor& bat
   const int64_t num_chunks = pick_num_chunks(n);
   const scalar_t* pts = points.data_ptr<scalar_t>();
   const int64_t* bat = batch.data_ptr<int64_t>();
-  std::vector<Extent> extents(num_chunks);
-  uint64_t* fixed_keys = reinterpret_cast<uint64_t*>(p2v_ptr);
+  const int64_t ps0 = points.stride(0), ps1 = points.stride(1), bs = batch.stride(0);
+
+  // Pass 1: batch range, bounding boxes, bad rows.
+  const int64_t num_boxes = shared_size ? 1 : num_samples;
+  std::vector<ChunkExtent> extents(num_chunks);
+  std::vector<Box> boxes(num_chunks * num_boxes);
   for_each_chunk(n, num_chunks, [&](int64_t c, int64_t begin, int64_t end) {
-    if (shared_size) {
-      voxel_keys_pass<scalar_t, true>(pts, points.stride(0), points.stride(1), bat, batch.stride(0), vs_ptr,
-                                      num_samples, begin, end, fixed_keys, extents[c]);
+    Box* chunk_boxes = boxes.data() + c * num_boxes;
+    if (shared_size && ps1 == 1 && ps0 == 3) {
+      extent_pass_rows<scalar_t, 3>(pts, bat, bs, num_samples, begin, end, chunk_boxes[0], extents[c]);
+    } else if (shared_size && ps1 == 1 && ps0 == 4) {
+      extent_pass_rows<scalar_t, 4>(pts, bat, bs, num_samples, begin, end, chunk_boxes[0], extents[c]);
+    } else if (shared_size) {
+      extent_pass<scalar_t, true>(pts, ps0, ps1, bat, bs, num_samples, begin, end, chunk_boxes, extents[c]);
     } else {
-      voxel_keys_pass<scalar_t, false>(pts, points.stride(0), points.stride(1), bat, batch.stride(0), vs_ptr,
-                                       num_samples, begin, end, fixed_keys, extents[c]);
+      extent_pass<scalar_t, false>(pts, ps0, ps1, bat, bs, num_samples, begin, end, chunk_boxes, extents[c]);
     }
   });
-  Extent ext;
-  for (const Extent& e : extents) {
-    ext.bad |= e.bad;
-    ext.b_lo = std::min(ext.b_lo, e.b_lo), ext.b_hi = std::max(ext.b_hi, e.b_hi);
-    for (int d = 0; d < 3; ++d) {
-      ext.q_lo[d] = std::min(ext.q_lo[d], e.q_lo[d]);
-      ext.q_hi[d] = std::max(ext.q_hi[d], e.q_hi[d]);
+  bool bad = false;
+  int64_t b_lo = INT64_MAX, b_hi = INT64_MIN;
+  for (const ChunkExtent& e : extents) {
+    bad |= e.bad;
+    b_lo = std::min(b_lo, e.b_lo), b_hi = std::max(b_hi, e.b_hi);
+  }
+  // Quotient range over all samples, each box divided by its own sample's size (exactly).
+  double q_lo[3] = {HUGE_VAL, HUGE_VAL, HUGE_VAL}, q_hi[3] = {-HUGE_VAL, -HUGE_VAL, -HUGE_VAL};
+  for (int64_t c = 0; c < num_chunks && !bad; ++c) {
+    for (int64_t k = 0; k < num_boxes; ++k) {
+      const Box& box = boxes[c * num_boxes + k];
+      if (!(box.lo[0] <= box.hi[0])) continue;  // no rows of this sample in this chunk
+      for (int d = 0; d < 3; ++d) {
+        q_lo[d] = std::min(q_lo[d], box.lo[d] / vs_ptr[3 * k + d]);
+        q_hi[d] = std::max(q_hi[d], box.hi[d] / vs_ptr[3 * k + d]);
+      }
     }
   }
-  if (ext.bad) report_voxelize_error<scalar_t>(points, batch, vs_ptr, shared_size, num_samples);
+  constexpr double q_min = static_cast<double>(kCoordMin), q_max = static_cast<double>(kCoordMax + 1);
+  for (int d = 0; d < 3; ++d) bad |= !(q_lo[d] >= q_min && q_hi[d] < q_max);  // also catches +-inf
+  if (bad) report_voxelize_error<scalar_t>(points, batch, vs_ptr, shared_size, num_samples);
 
   DenseKey dk;
-  dk.min[0] = ext.b_lo;
-  int64_t hi[4] = {ext.b_hi, 0, 0, 0};
+  dk.min[0] = b_lo;
+  int64_t hi[4] = {b_hi, 0, 0, 0};
   for (int d = 0; d < 3; ++d) {
-    dk.min[d + 1] = floor_to_int(ext.q_lo[d]);
-    hi[d + 1] = floor_to_int(ext.q_hi[d]);
+    dk.min[d + 1] = floor_to_int(q_lo[d]);
+    hi[d + 1] = floor_to_int(q_hi[d]);
   }
   dk.bits = 0;
   for (int f = 3; f >= 0; --f) {
@@ -484,15 +765,45 @@ VoxelizeOutput voxelize_cpu_impl(const at::Tensor& points, const at::Tensor& bat
     dk.shift[f] = dk.bits;
     dk.bits += dk.width[f];
   }
+
+  // Reciprocal sizes for pass 2's multiply; a size whose reciprocal is not a normal double
+  // (beyond ~1e308 or below ~1e-308) would break the 2^-36 bound, so then every row divides.
+  std::vector<double> recip(3 * (shared_size ? 1 : voxel_size.size(0)));
+  bool normal = true;
+  for (size_t j = 0; j < recip.size(); ++j) {
+    recip[j] = 1.0 / vs_ptr[j];
+    normal &= std::isnormal(recip[j]);
+  }
+  if (!normal) std::fill(recip.begin(), recip.end(), 0.0);
+  auto fill = [&](int64_t begin, int64_t end, const auto& emit) {
+    FieldSpan span;
+#if defined(__SSE2__)
+    if (shared_size && ps1 == 1 && ps0 == 3) {
+      span = key_pass_rows<scalar_t, 3>(pts, bat, bs, vs_ptr, recip.data(), dk, begin, end, emit);
+    } else if (shared_size && ps1 == 1 && ps0 == 4) {
+      span = key_pass_rows<scalar_t, 4>(pts, bat, bs, vs_ptr, recip.data(), dk, begin, end, emit);
+    } else
+#endif
+    if (shared_size) {
+      span = key_pass<scalar_t, true>(pts, ps0, ps1, bat, bs, vs_ptr, recip.data(), dk, begin, end, emit);
+    } else {
+      span = key_pass<scalar_t, false>(pts, ps0, ps1, bat, bs, vs_ptr, recip.data(), dk, begin, end, emit);
+    }
+    // Cheap insurance for the boundary argument above: a field offset outside [0, 2^width)
+    // would corrupt its neighbours in the packed key (parallel_for rethrows on the caller).
+    TORCH_CHECK((span.b >> dk.width[0]) == 0 && (span.x >> dk.width[1]) == 0 && (span.y >> dk.width[2]) == 0 &&
+                    (span.z >> dk.width[3]) == 0,
+                "m3net.voxelize: internal error: a voxel index left the range its bounding box allows");
+  };
   const int index_bits = bit_width(static_cast<uint64_t>(n - 1));
   at::Tensor coords, counts;
   if (dk.bits + index_bits <= 64) {
-    sort_and_emit(PackedLayout{index_bits}, dk, n, num_chunks, fixed_keys, fixed_keys,
+    sort_and_emit(PackedLayout{index_bits}, dk, n, num_chunks, fill, reinterpret_cast<uint64_t*>(p2v_ptr),
                   reinterpret_cast<uint64_t*>(order_ptr), p2v_ptr, order_ptr, coords, counts, long_opts, int_opts);
   } else {
     using Elem = PairLayout::Elem;
     std::unique_ptr<Elem[]> elems(new Elem[n]), sorted(new Elem[n]);
-    sort_and_emit(PairLayout{}, dk, n, num_chunks, fixed_keys, elems.get(), sorted.get(), p2v_ptr, order_ptr, coords,
+    sort_and_emit(PairLayout{}, dk, n, num_chunks, fill, elems.get(), sorted.get(), p2v_ptr, order_ptr, coords,
                   counts, long_opts, int_opts);
   }
   return {coords, point2voxel, counts, point_order};

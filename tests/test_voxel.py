@@ -344,3 +344,106 @@ def test_voxelize_parallel_path_matches_reference():
         _check_against_reference(points, batch, voxel_size)
     finally:
         torch.set_num_threads(threads)
+
+
+def _points_on_voxel_boundaries(voxel: float, dtype: torch.dtype, count: int = 3000) -> torch.Tensor:
+    """Multiples of `voxel` and values a few ulps around them: in float64, floor(p * (1 / voxel))
+    and floor(p / voxel) disagree for some of them."""
+    rng = np.random.default_rng(11)
+    np_dtype = np.float32 if dtype == torch.float32 else np.float64
+    exact = (rng.integers(-3000, 3000, size=(count, 3)) * voxel).astype(np_dtype)
+    p = exact
+    for _ in range(3):  # walk each value up to 3 ulps either way
+        step = rng.integers(-1, 2, size=p.shape)
+        p = np.where(step > 0, np.nextafter(p, np_dtype(np.inf)), np.where(step < 0, np.nextafter(p, np_dtype(-np.inf)), p))
+    return torch.from_numpy(np.concatenate([exact, p]))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("voxel", [0.05, 0.1, 0.07, 0.13])
+def test_voxelize_cpu_exact_on_voxel_boundaries(voxel, dtype):
+    """Points within a few ulps of voxel boundaries land where floor(p / size) puts them, also
+    where a multiplied reciprocal would round across the boundary; every point layout."""
+    points = _points_on_voxel_boundaries(voxel, dtype)
+    if dtype == torch.float64:  # float32 points are never that close to a multiple of these sizes
+        p64 = points.numpy()
+        assert (np.floor(p64 * (1.0 / voxel)) != np.floor(p64 / voxel)).any(), "no row a reciprocal gets wrong"
+    batch = torch.zeros(points.shape[0], dtype=torch.long)
+    size = torch.tensor([[voxel] * 3], dtype=torch.float64)
+    wide = torch.cat([points, torch.full_like(points, float("nan"))], dim=1)  # [N, 6]; NaNs never read
+    layouts = {"rows of 3": points, "rows of 4": wide[:, :4].contiguous(), "strided": wide[:, :3],
+               "column-major": points.t().contiguous().t()}
+    layouts["rows of 4"][:, 3] = float("nan")
+    for name, pts in layouts.items():
+        _check_against_reference(pts, batch, size)
+    # Per-sample sizes (the scalar path with a reciprocal per sample).
+    batch2 = torch.arange(points.shape[0]) % 2
+    _check_against_reference(points, batch2, torch.tensor([[voxel] * 3, [voxel * 2] * 3], dtype=torch.float64))
+
+
+@pytest.mark.parametrize("num_points", [1, 2, 3, 4, 5, 7, 13, 1001])
+@pytest.mark.parametrize("columns", [3, 4])
+def test_voxelize_cpu_row_blocks_and_tails(num_points, columns):
+    """Contiguous rows go through blocks of 12 values plus a tail of up to 3 rows."""
+    g = torch.Generator().manual_seed(num_points)
+    points = (torch.rand(num_points, columns, generator=g) - 0.5) * 9
+    batch = torch.zeros(num_points, dtype=torch.long)
+    for dtype in (torch.float32, torch.float64):
+        _check_against_reference(points.to(dtype), batch, torch.tensor([[0.2, 0.3, 0.1]]))
+        _check_against_reference(points.to(dtype), batch + 3, torch.tensor([[0.2, 0.3, 0.1]]))
+
+
+@pytest.mark.parametrize("columns", [3, 4])
+@pytest.mark.parametrize("row", [0, 6, 12, 20])
+def test_voxelize_cpu_non_finite_in_blocks_and_tail(columns, row):
+    points = torch.rand(22, columns) * 4  # 22 rows: blocks, then a tail (rows 20, 21)
+    batch = torch.zeros(22, dtype=torch.long)
+    size = torch.tensor([[0.1, 0.1, 0.1]])
+    for value in (float("nan"), float("inf"), -float("inf")):
+        bad = points.clone()
+        bad[row, 2] = value
+        with pytest.raises(ValueError, match=f"point {row} has a non-finite coordinate"):
+            torch.ops.m3net.voxelize(bad, batch, size)
+    if columns == 4:  # the fourth column is never read
+        ok = points.clone()
+        ok[:, 3] = float("nan")
+        _check_against_reference(ok, batch, size)
+    bad_batch = batch.clone()
+    bad_batch[row] = -1
+    with pytest.raises(ValueError, match=f"point {row} has batch index -1"):
+        torch.ops.m3net.voxelize(points, bad_batch, size)
+
+
+def test_voxelize_cpu_extreme_voxel_sizes():
+    """Sizes whose reciprocal is not a normal double (every row divides) and tiny sizes."""
+    g = torch.Generator().manual_seed(3)
+    signs = torch.randint(0, 2, (50, 3), generator=g) * 2 - 1
+    huge_points = signs * torch.rand(50, 3, generator=g, dtype=torch.float64) * 1e308
+    batch = torch.zeros(50, dtype=torch.long)
+    _check_against_reference(huge_points, batch, torch.tensor([[1.7e308, 1e308, 5e307]], dtype=torch.float64))
+    tiny_points = (torch.rand(50, 3, generator=g, dtype=torch.float64) - 0.5) * 1e-296
+    _check_against_reference(tiny_points, batch, torch.tensor([[1e-300, 3e-300, 1e-299]], dtype=torch.float64))
+    subnormal = torch.tensor([[5e-324, 5e-324, 5e-324]], dtype=torch.float64)
+    _check_against_reference(torch.zeros(4, 3, dtype=torch.float64), torch.zeros(4, dtype=torch.long), subnormal)
+    few_units = torch.tensor([[6.0, -3.0, 0.0], [1.0, 2.0, -7.0]], dtype=torch.float64) * 5e-324
+    _check_against_reference(few_units, torch.zeros(2, dtype=torch.long), subnormal)
+
+
+@pytest.mark.parametrize("columns", [3, 4])
+def test_voxelize_parallel_path_shared_size_rows(columns):
+    """The multi-threaded path with one shared size and contiguous rows (blocks per chunk)."""
+    g = torch.Generator().manual_seed(5)
+    n = 300_001
+    points = (torch.rand(n, columns, generator=g) - 0.5) * torch.tensor([100.0, 100.0, 8.0, 1.0][:columns])
+    batch = torch.randint(0, 2, (n,), generator=g)
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        _check_against_reference(points, batch, torch.tensor([[0.05, 0.05, 0.05]]))
+        serial_free = torch.ops.m3net.voxelize(points, batch, torch.tensor([[0.05, 0.05, 0.05]]))
+        torch.set_num_threads(1)
+        serial = torch.ops.m3net.voxelize(points, batch, torch.tensor([[0.05, 0.05, 0.05]]))
+        for a, b in zip(serial_free, serial):
+            assert torch.equal(a, b)
+    finally:
+        torch.set_num_threads(threads)

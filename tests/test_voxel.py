@@ -447,3 +447,22 @@ def test_voxelize_parallel_path_shared_size_rows(columns):
             assert torch.equal(a, b)
     finally:
         torch.set_num_threads(threads)
+
+
+@pytest.mark.parametrize("layout", ["tall columns", "columns in reverse", "flat", "many columns"])
+def test_voxelize_cpu_column_sort(layout):
+    """The serial path sorts by the bits above z and then puts each voxel column in z order when
+    that saves a radix pass: short columns by insertion, tall or badly ordered ones whole."""
+    g = torch.Generator().manual_seed(9)
+    if layout == "tall columns":  # 6 columns of ~700 points each, z random
+        xy = torch.randint(0, 3, (4000, 2), generator=g).double() * 0.5
+        points = torch.cat([xy, torch.rand(4000, 1, generator=g, dtype=torch.float64) * 200], dim=1)
+    elif layout == "columns in reverse":  # z descending within each column: every point moves
+        z = torch.arange(3000, 0, -1, dtype=torch.float64)[:, None] * 0.1
+        points = torch.cat([torch.zeros(3000, 1, dtype=torch.float64), (torch.arange(3000)[:, None] % 4) * 1.0, z], dim=1)
+    elif layout == "flat":  # z is one value: nothing to gain, plain radix passes
+        points = torch.cat([torch.rand(3000, 2, generator=g) * 40, torch.full((3000, 1), 0.01)], dim=1)
+    else:
+        points = (torch.rand(20000, 3, generator=g) - 0.5) * torch.tensor([300.0, 300.0, 20.0])
+    batch = torch.zeros(points.shape[0], dtype=torch.long)
+    _check_against_reference(points, batch, torch.tensor([[0.1, 0.1, 0.1]]))

@@ -464,6 +464,7 @@ constexpr int64_t kInsertionSortMax = 32;
 
 struct DigitPlan {
   int digits = 0, digit_bits = 0;
+  int low_bits = 0;  // key bits below the digits (left to sort_columns)
 };
 
 // LSD digits for `bits` key bits over n elements: wide digits (few passes) for big inputs,
@@ -481,7 +482,7 @@ DigitPlan plan_digits(int bits, int64_t n) {
 template <int kDigits, typename L>
 inline void count_digits(const L& lay, typename L::Elem e, const DigitPlan plan, uint32_t* hist) {
   const uint64_t mask = (uint64_t(1) << plan.digit_bits) - 1;
-  const uint64_t k = lay.key_bits_from(e, 0);
+  const uint64_t k = lay.key_bits_from(e, plan.low_bits);
   if constexpr (kDigits > 0) {
     for (int p = 0; p < kDigits; ++p) ++hist[(p << plan.digit_bits) + ((k >> (p * plan.digit_bits)) & mask)];
   } else {
@@ -510,7 +511,7 @@ typename L::Elem* radix_passes(const L& lay, typename L::Elem* cur, typename L::
   const uint64_t mask = static_cast<uint64_t>(buckets - 1);
   for (int p = 0; p < plan.digits; ++p) {
     uint32_t* h = hist + (p << plan.digit_bits);
-    const int shift = p * plan.digit_bits;
+    const int shift = plan.low_bits + p * plan.digit_bits;
     if (skip_constant && h[lay.key_bits_from(cur[0], shift) & mask] == n) continue;
     uint32_t running = 0;
     for (int64_t d = 0; d < buckets; ++d) {
@@ -558,6 +559,38 @@ void sort_bucket(const L& lay, typename L::Elem* data, typename L::Elem* tmp, in
   if (result != data) std::copy(result, result + n, data);
 }
 
+// Finishes sorting data[0, n), which radix passes left sorted by key >> low_bits only (stably,
+// so by point index within equal high bits): an insertion sort that never crosses a column
+// (a run of equal high bits, the low bits being z), since every key of a lower column is
+// smaller. A LiDAR column holds 1.5 points on average and 9 % of neighbours are out of order,
+// so this costs a fraction of the radix pass it replaces. An element that would move further
+// than kInsertionSortMax sends its whole column to sort_bucket instead, which bounds the work
+// for tall columns. `tmp` is scratch of n elements.
+template <typename L>
+void sort_columns(const L& lay, typename L::Elem* data, typename L::Elem* tmp, int64_t n, int low_bits,
+                  std::vector<uint32_t>& hist_buffer) {
+  using Elem = typename L::Elem;
+  for (int64_t i = 1; i < n; ++i) {
+    const Elem e = data[i];
+    const uint64_t k = lay.key(e);
+    if (!(k < lay.key(data[i - 1]))) continue;
+    const int64_t stop = std::max<int64_t>(1, i - kInsertionSortMax);
+    int64_t j = i - 1;  // data[j, i) all have keys above k
+    while (j >= stop && lay.key(data[j - 1]) > k) --j;
+    if (j == 0 || !(lay.key(data[j - 1]) > k)) {
+      std::copy_backward(data + j, data + i, data + i + 1);  // stable: e goes after equal keys
+      data[j] = e;
+      continue;
+    }
+    const uint64_t column = k >> low_bits;
+    int64_t begin = j, end = i + 1;
+    while (begin > 0 && lay.key(data[begin - 1]) >> low_bits == column) --begin;
+    while (end < n && lay.key(data[end]) >> low_bits == column) ++end;
+    sort_bucket(lay, data + begin, tmp + begin, end - begin, low_bits, hist_buffer);
+    i = end - 1;  // the next column starts above this one's keys
+  }
+}
+
 // Passes 2-5. fill(begin, end, emit) runs pass 2 over rows [begin, end), calling emit(row, dense
 // key) per row. The sorted points end up in `sorted`, so point2voxel (written in pass 5 in point
 // order) may alias `elems`, and (packed layout) point_order may alias `sorted`: each entry is read
@@ -574,7 +607,16 @@ void sort_and_emit(const L& lay, const DenseKey& dk, int64_t n, int64_t num_chun
   if (num_chunks == 1) {
     // Serial: one LSD radix sort of everything. Pass 2 writes the elements and counts every digit
     // in the same read, into whichever buffer makes the last pass land in `sorted` (no copies).
-    const DigitPlan plan = plan_digits(dk.bits, n);
+    // When radix passes over the bits above z alone are fewer, they sort by column and
+    // sort_columns puts each column in order.
+    DigitPlan plan = plan_digits(dk.bits, n);
+    const int z_bits = dk.width[3];
+    const DigitPlan column_plan = plan_digits(dk.bits - z_bits, n);
+    const bool by_column = z_bits > 0 && column_plan.digits < plan.digits;
+    if (by_column) {
+      plan = column_plan;
+      plan.low_bits = z_bits;
+    }
     std::vector<uint32_t> hist(static_cast<size_t>(std::max(plan.digits, 1)) << plan.digit_bits, 0u);
     Elem* first = plan.digits % 2 == 0 ? sorted : elems;
     dispatch_digits(plan, [&](auto kDigits) {
@@ -586,6 +628,7 @@ void sort_and_emit(const L& lay, const DenseKey& dk, int64_t n, int64_t num_chun
       });
     });
     radix_passes(lay, first, first == sorted ? elems : sorted, n, plan, hist.data(), /*skip_constant=*/false);
+    if (by_column) sort_columns(lay, sorted, elems, n, z_bits, hist);
     int64_t heads = 1;
     for (int64_t i = 1; i < n; ++i) heads += lay.key(sorted[i]) != lay.key(sorted[i - 1]);
     bucket_begin = {0, n};

@@ -383,8 +383,9 @@ inline void load_pairs(const double* p, __m128d out[6]) {
 // key_pass for a shared size and rows of kPeriod contiguous values, the arithmetic in SSE2 over
 // blocks of 12 values (lane l holds column l % kPeriod): fixed point, boundary test and field
 // per lane, so only the key assembly is per row. A block with any row near a boundary, and the
-// last few rows, go through key_pass itself.
-template <typename scalar_t, int kPeriod, typename Emit>
+// last few rows, go through key_pass itself. kOneSample: every batch index is dk.min[0] (the
+// batch field is 0 bits wide), so the batch is not read again.
+template <typename scalar_t, int kPeriod, bool kOneSample, typename Emit>
 FieldSpan key_pass_rows(const scalar_t* pts, const int64_t* bat, int64_t bs, const double* sizes, const double* recip,
                         const DenseKey& dk, int64_t begin, int64_t end, const Emit& emit) {
   constexpr int kLanes = 12, kRowsPerBlock = kLanes / kPeriod;
@@ -441,7 +442,7 @@ FieldSpan key_pass_rows(const scalar_t* pts, const int64_t* bat, int64_t bs, con
     }
     for (int j = 0; j < kRowsPerBlock; ++j) {
       const int64_t i = first + j;
-      const uint64_t fb = static_cast<uint64_t>(bat[i * bs] - b_min);
+      const uint64_t fb = kOneSample ? 0 : static_cast<uint64_t>(bat[i * bs] - b_min);
       span.b |= fb;
       emit(i, fb << sb | field[j * kPeriod] << sx | field[j * kPeriod + 1] << sy | field[j * kPeriod + 2]);
     }
@@ -821,10 +822,13 @@ VoxelizeOutput voxelize_cpu_impl(const at::Tensor& points, const at::Tensor& bat
   auto fill = [&](int64_t begin, int64_t end, const auto& emit) {
     FieldSpan span;
 #if defined(__SSE2__)
+    const bool one_sample = dk.width[0] == 0;
     if (shared_size && ps1 == 1 && ps0 == 3) {
-      span = key_pass_rows<scalar_t, 3>(pts, bat, bs, vs_ptr, recip.data(), dk, begin, end, emit);
+      span = one_sample ? key_pass_rows<scalar_t, 3, true>(pts, bat, bs, vs_ptr, recip.data(), dk, begin, end, emit)
+                        : key_pass_rows<scalar_t, 3, false>(pts, bat, bs, vs_ptr, recip.data(), dk, begin, end, emit);
     } else if (shared_size && ps1 == 1 && ps0 == 4) {
-      span = key_pass_rows<scalar_t, 4>(pts, bat, bs, vs_ptr, recip.data(), dk, begin, end, emit);
+      span = one_sample ? key_pass_rows<scalar_t, 4, true>(pts, bat, bs, vs_ptr, recip.data(), dk, begin, end, emit)
+                        : key_pass_rows<scalar_t, 4, false>(pts, bat, bs, vs_ptr, recip.data(), dk, begin, end, emit);
     } else
 #endif
     if (shared_size) {

@@ -719,7 +719,7 @@ void sort_and_emit(const L& lay, const DenseKey& dk, int64_t n, int64_t num_chun
       const uint64_t key = lay.key(e);
       const bool head = key != prev;
       vid += head;
-      run_start = head ? i : run_start;
+      run_start ^= (run_start ^ i) & -static_cast<int64_t>(head);  // a select the compiler keeps branch-free
       prev = key;
       int32_t* c = coords_ptr + 4 * vid;
       c[0] = static_cast<int32_t>((key >> sb) + b0);  // b is the top field: no mask

@@ -391,6 +391,10 @@ def test_voxelize_cpu_row_blocks_and_tails(num_points, columns):
     for dtype in (torch.float32, torch.float64):
         _check_against_reference(points.to(dtype), batch, torch.tensor([[0.2, 0.3, 0.1]]))
         _check_against_reference(points.to(dtype), batch + 3, torch.tensor([[0.2, 0.3, 0.1]]))
+    if columns == 4:  # rows of stride 4 whose storage ends right after the last row's z
+        storage = points.reshape(-1)[: 4 * num_points - 1].clone()
+        view = storage.as_strided((num_points, 3), (4, 1))
+        _check_against_reference(view, batch, torch.tensor([[0.2, 0.3, 0.1]]))
 
 
 @pytest.mark.parametrize("columns", [3, 4])

@@ -23,17 +23,25 @@ namespace {
 // ---- voxelize ---------------------------------------------------------------------------------
 //
 // Pipeline (each step one pass over memory, at most one parallel region each):
-//   1. per point: exact floor(p / size) per axis -> a fixed-layout packed key (hash.h's pack_key)
-//      plus the per-chunk extent (min/max of b and of p / size). Any bad input only sets a flag;
-//      a slow, exact re-scan (report_voxelize_error) then names the first offending point.
-//   2. per point: the packed key -> a dense key (each field minus its minimum, packed into just
-//      the bits its range needs: ~32 bits for a scan at 0.05 m instead of 63) with the point
-//      index in the low bits of the same uint64, and a per-chunk histogram of the top bits.
+//   1. per point: the batch range and the bounding box of the raw coordinates (per sample when
+//      samples have their own sizes); the box divided by the size bounds every voxel index
+//      exactly, so it decides the dense key layout (each field minus its minimum, packed into
+//      just the bits its range needs: 34 bits for a scan at 0.05 m instead of 63) and whether
+//      any index leaves the key range. Any bad input only sets a flag; a slow, exact re-scan
+//      (report_voxelize_error) then names the first offending point.
+//   2. per point: the dense key, floor(p / size) per axis taken from p * (1 / size) in fixed
+//      point, with the exact division redone for the rare points next to a voxel boundary
+//      (see kFracBits), and the point index in the low bits of the same uint64; the radix
+//      histograms (serial) or a per-chunk histogram of the top bits (parallel) in the same read.
+//   Serial (one chunk): LSD radix passes, over the bits above z only when that saves a pass
+//   (then sort_columns puts each voxel column in order), and a count of distinct keys.
+//   Parallel:
 //   3. stable parallel partition by the top bits (MSD) into cache-sized buckets.
 //   4. per bucket: LSD radix sort on the remaining bits (insertion sort for tiny buckets), and
 //      a count of distinct keys.
 //   5. per bucket: outputs; coords decode straight from the dense key; the sorted points
 //      themselves are point_order (points grouped by voxel, ascending within each voxel).
+// Contiguous rows of 3 or 4 values with one shared size run passes 1 and 2 in SSE2 blocks.
 // No comparison sort anywhere, and sorting uint64s with the index packed in moves 8 bytes per
 // point per pass instead of 16. When key bits + index bits exceed 64 (enormous extents), a
 // {key, index} pair layout runs the same code.
@@ -280,7 +288,9 @@ void extent_pass_rows(const scalar_t* pts, const int64_t* bat, int64_t bs, int64
   constexpr int kLanes = LaneBounds<scalar_t>::kLanes;
   static_assert(kLanes % kPeriod == 0);
   constexpr int64_t kRowsPerBlock = kLanes / kPeriod;
-  const int64_t blocks = (end - begin) / kRowsPerBlock;
+  // With 4 values per row, the last row's fourth value may lie past the end of the storage (a
+  // [N, 3] view with row stride 4): blocks stop before the last row, which the tail handles.
+  const int64_t blocks = std::max<int64_t>(0, end - begin - (kPeriod > 3 ? 1 : 0)) / kRowsPerBlock;
   lanes.add_blocks(pts + begin * kPeriod, blocks);
   bool poisoned = false;
   for (int l = 0; l < kLanes; ++l) {
@@ -415,7 +425,9 @@ FieldSpan key_pass_rows(const scalar_t* pts, const int64_t* bat, int64_t bs, con
   const int sb = dk.shift[0], sx = dk.shift[1], sy = dk.shift[2];
   FieldSpan span;
   alignas(16) uint64_t field[kLanes];
-  const int64_t blocks = (end - begin) / kRowsPerBlock;
+  // With 4 values per row, the last row's fourth value may lie past the end of the storage (a
+  // [N, 3] view with row stride 4): blocks stop before the last row, which the tail handles.
+  const int64_t blocks = std::max<int64_t>(0, end - begin - (kPeriod > 3 ? 1 : 0)) / kRowsPerBlock;
   for (int64_t blk = 0; blk < blocks; ++blk) {
     const int64_t first = begin + blk * kRowsPerBlock;
     __m128d p[6];

@@ -583,24 +583,27 @@ template <typename L>
 void sort_columns(const L& lay, typename L::Elem* data, typename L::Elem* tmp, int64_t n, int low_bits,
                   std::vector<uint32_t>& hist_buffer) {
   using Elem = typename L::Elem;
+  uint64_t prev = lay.key(data[0]);  // the largest key so far
   for (int64_t i = 1; i < n; ++i) {
     const Elem e = data[i];
     const uint64_t k = lay.key(e);
-    if (!(k < lay.key(data[i - 1]))) continue;
-    const int64_t stop = std::max<int64_t>(1, i - kInsertionSortMax);
-    int64_t j = i - 1;  // data[j, i) all have keys above k
-    while (j >= stop && lay.key(data[j - 1]) > k) --j;
-    if (j == 0 || !(lay.key(data[j - 1]) > k)) {
-      std::copy_backward(data + j, data + i, data + i + 1);  // stable: e goes after equal keys
-      data[j] = e;
+    if (k >= prev) {
+      prev = k;
       continue;
     }
+    const int64_t stop = std::max<int64_t>(0, i - kInsertionSortMax);
+    int64_t j = i;
+    for (; j > stop && lay.key(data[j - 1]) > k; --j) data[j] = data[j - 1];  // stable: after equal keys
+    data[j] = e;
+    if (j == 0 || !(lay.key(data[j - 1]) > k)) continue;
+    // Moved as far as allowed and still out of order: a tall column, sorted whole.
     const uint64_t column = k >> low_bits;
     int64_t begin = j, end = i + 1;
     while (begin > 0 && lay.key(data[begin - 1]) >> low_bits == column) --begin;
     while (end < n && lay.key(data[end]) >> low_bits == column) ++end;
     sort_bucket(lay, data + begin, tmp + begin, end - begin, low_bits, hist_buffer);
     i = end - 1;  // the next column starts above this one's keys
+    prev = lay.key(data[i]);
   }
 }
 

@@ -124,6 +124,8 @@ def bench_one(name: str, batch, device: torch.device, amp: bool, iters: int, war
 
 
 def main() -> None:
+    from m3net.ops.sparse_conv import use_conv_algorithm
+
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--backbones", default="ptv3,ptv2,minkunet")
@@ -141,6 +143,9 @@ def main() -> None:
     parser.add_argument("--domains", default="0",
                         help="comma list of sample dataset ids cycled over the batch (e.g. 0,1,2: a mixed batch "
                              "routed through all three decoupled norms)")
+    parser.add_argument("--conv-algorithms", default="auto",
+                        help="comma list of sparse-convolution algorithms to time side by side (auto, pair-gemm, "
+                             "implicit-gemm; see m3net.ops.sparse_conv)")
     parser.add_argument("--out", help="write the results as JSON here")
     args = parser.parse_args()
 
@@ -158,13 +163,14 @@ def main() -> None:
         for precision in precisions:
             for name in args.backbones.split(","):
                 variants = {"off": [False], "on": [True], "both": [False, True]}[args.checkpoint] if name in CHECKPOINTABLE else [False]
-                for checkpoint in variants:
+                for checkpoint, algorithm in [(c, a) for c in variants for a in args.conv_algorithms.split(",")]:
                     try:
-                        row = {"batch": batch_size,
-                               **bench_one(name, batch, device, precision == "amp", iters, warmup, args.grid_scale,
-                                           args.profile, checkpoint)}
+                        with use_conv_algorithm(algorithm):
+                            row = {"batch": batch_size, "conv_algorithm": algorithm,
+                                   **bench_one(name, batch, device, precision == "amp", iters, warmup, args.grid_scale,
+                                               args.profile, checkpoint)}
                     except torch.cuda.OutOfMemoryError:
-                        row = {"batch": batch_size, "backbone": name, "precision": precision,
+                        row = {"batch": batch_size, "conv_algorithm": algorithm, "backbone": name, "precision": precision,
                                "checkpoint": checkpoint if name in CHECKPOINTABLE else None, "median_step_ms": "OOM"}
                     if row["median_step_ms"] == "OOM":  # outside the handler: its traceback held the model
                         gc.collect()
@@ -174,7 +180,7 @@ def main() -> None:
     env = environment()
     print(f"\ndevice {args.device}, torch {env['torch']}, {env['cpu_threads']} CPU threads, GPU: {env.get('gpu', '-')}")
     print_table(f"training step, real scan x batch, voxel {args.voxel} m, PTv2 grid x{args.grid_scale} (median ms)", rows,
-                ["batch", "backbone", "checkpoint", "precision", "voxels", "backbone_params", "median_step_ms", "peak_gpu_mib"])
+                ["batch", "backbone", "checkpoint", "conv_algorithm", "precision", "voxels", "backbone_params", "median_step_ms", "peak_gpu_mib"])
     write_json(args.out, {"environment": env, "voxel": args.voxel, "rows": rows})
 
 

@@ -37,12 +37,13 @@ from torch.nn import functional as F
 
 import m3net
 from m3net.models.minkunet import MINKUNET_PRESETS, MinkUNet, count_parameters
+from m3net.ops.sparse_conv import use_conv_algorithm
 from m3net.sparse import SparseTensor, use_backend
 
 from common import SPVNAS_SCAN as SCAN  # benchmarks/ is the script directory
 
 NUM_CLASSES = 19
-PHASES = ("m3net::kernel_map", "m3net::gather", "m3net::gemm", "m3net::scatter")
+PHASES = ("m3net::kernel_map", "m3net::gather", "m3net::gemm", "m3net::scatter", "m3net::implicit_gemm")
 
 
 # ---- input ---------------------------------------------------------------------------------
@@ -203,7 +204,8 @@ def make_steps(engine: str, model: nn.Module, head: nn.Module, data, batch_size:
     """(inference_step, train_step) closures for one engine."""
     coords, feats, labels = data
     autocast = (lambda: torch.autocast("cuda", dtype=torch.float16)) if amp else nullcontext
-    backend = (lambda: use_backend("reference")) if engine == "reference" else nullcontext
+    backend = {"reference": lambda: use_backend("reference"),
+               "m3net_pairs": lambda: use_conv_algorithm("pair-gemm")}.get(engine, nullcontext)
 
     if engine == "spconv":
         def make_input():
@@ -236,7 +238,8 @@ def make_steps(engine: str, model: nn.Module, head: nn.Module, data, batch_size:
 
 
 def build_model(engine: str, device: str, preset: str) -> nn.Module:
-    """engine: m3net (deterministic reduction), m3net_atomic (float-atomic scatter), spconv, reference."""
+    """engine: m3net (default algorithms), m3net_pairs (pair GEMM for every layer), m3net_atomic
+    (float-atomic scatter), spconv, reference."""
     cfg = MINKUNET_PRESETS[preset]
     if engine == "spconv":
         return build_spconv_minkunet(4, cfg["channels"], cfg["layers"]).to(device)
@@ -326,6 +329,10 @@ def cross_check(device: str, data, batch_size: int, preset: str) -> dict:
     ours = build_model("m3net", device, preset).eval()
     theirs = build_model("spconv", device, preset).eval()
     copy_weights_to_spconv(ours, theirs)
+    with torch.inference_mode(), torch.autocast("cuda", dtype=torch.float16):
+        amp_auto = ours(SparseTensor(coords, feats, batch_size=batch_size)).feats.float()
+        with use_conv_algorithm("pair-gemm"):
+            amp_pairs = ours(SparseTensor(coords, feats, batch_size=batch_size)).feats.float()
     with torch.inference_mode():
         a = ours(SparseTensor(coords, feats, batch_size=batch_size)).feats.float()
         b = theirs(spconv_input(coords, feats, batch_size)).features.float()
@@ -336,6 +343,7 @@ def cross_check(device: str, data, batch_size: int, preset: str) -> dict:
     return {
         "m3net_vs_spconv_max_rel": float((a - b).abs().max() / scale),
         "m3net_vs_reference_max_rel": float((a - m3_ref).abs().max() / a.abs().max().clamp(min=1e-12)),
+        "amp_implicit_vs_pairs_max_rel": float((amp_auto - amp_pairs).abs().max() / amp_pairs.abs().max().clamp(min=1e-12)),
     }
 
 
@@ -360,19 +368,19 @@ def summary_table(rows: list[dict]) -> str:
         return f"{r['peak_mem_mib']:.0f}" if r and "peak_mem_mib" in r else "-"
 
     lines = ["", "mode       batch precision  | m3net ms  spconv ms  reference ms | m3net/spconv | peak MiB m3net/spconv/ref"
-             " | m3net_atomic ms", "-" * 130]
+             " | m3net_atomic ms | m3net_pairs ms", "-" * 150]
     for mode in ("inference", "train"):
         for batch in (1, 4):
             for precision in ("fp32", "amp_fp16"):
-                m, s, r, a = (find(e, "cuda", batch, precision, mode)
-                              for e in ("m3net", "spconv", "reference", "m3net_atomic"))
+                m, s, r, a, p = (find(e, "cuda", batch, precision, mode)
+                                 for e in ("m3net", "spconv", "reference", "m3net_atomic", "m3net_pairs"))
                 if m is None and s is None and r is None:
                     continue
                 ratio = "-"
                 if m and s and "error" not in m and "error" not in s:
                     ratio = f"{m['median_ms'] / s['median_ms']:.2f}x"
                 lines.append(f"{mode:<10} {batch:>5} {precision:<9}  | {cell(m):>8} {cell(s):>10} {cell(r):>13} | "
-                             f"{ratio:>12} | {mem(m)}/{mem(s)}/{mem(r)} | {cell(a)}")
+                             f"{ratio:>12} | {mem(m)}/{mem(s)}/{mem(r)} | {cell(a):>15} | {cell(p)}")
     cpu = [r for r in rows if r["device"] == "cpu"]
     for r in cpu:
         lines.append(f"{r['mode']:<10} {r['batch']:>5} {r['precision']:<9}  | {cell(r):>8} (m3net on CPU, "
@@ -386,11 +394,11 @@ def summary_table(rows: list[dict]) -> str:
 
 def breakdown_table(name: str, table: dict) -> str:
     lines = [f"", f"m3net per-layer-type breakdown, one training step ({name}), ms",
-             f"{'layer type':<28} {'kernel map':>10} {'gather':>8} {'GEMM':>8} {'scatter':>8} {'total':>8}"]
+             f"{'layer type':<28} {'kernel map':>10} {'gather':>8} {'GEMM':>8} {'scatter':>8} {'implicit':>8} {'total':>8}"]
     for layer, row in sorted(table.items()):
         total = sum(row.values())
-        lines.append(f"{layer:<28} {row['kernel_map']:>10.2f} {row['gather']:>8.2f} {row['gemm']:>8.2f} "
-                     f"{row['scatter']:>8.2f} {total:>8.2f}")
+        lines.append(f"{layer:<28} {row.get('kernel_map', 0):>10.2f} {row.get('gather', 0):>8.2f} {row.get('gemm', 0):>8.2f} "
+                     f"{row.get('scatter', 0):>8.2f} {row.get('implicit_gemm', 0):>8.2f} {total:>8.2f}")
     return "\n".join(lines)
 
 
@@ -401,7 +409,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--warmup", type=int, default=5, help="warm-up iterations per GPU configuration")
     parser.add_argument("--cpu-iters", type=int, default=2, help="timed iterations on the CPU (0: skip the CPU)")
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 4])
-    parser.add_argument("--engines", nargs="+", default=["m3net", "m3net_atomic", "spconv", "reference"])
+    parser.add_argument("--engines", nargs="+", default=["m3net", "m3net_pairs", "m3net_atomic", "spconv", "reference"])
     parser.add_argument("--preset", default="spunet", choices=sorted(MINKUNET_PRESETS))
     parser.add_argument("--verbose", action="store_true")
     args = parser.parse_args(argv)

@@ -60,6 +60,13 @@ TORCH_LIBRARY(m3net, m) {
         "Tensor in_ptr, Tensor in_pos, Tensor out_ptr, Tensor out_pos, Tensor slot_kernel, int[] group_slots, "
         "int[] group_rows, int identity_offset, bool deterministic, bool[2] output_mask) -> "
         "(Tensor grad_feats, Tensor grad_weight)");
+  // The submanifold convolution from its neighbour table nbr int32 [N, K] (kernel_map_neighbors of
+  // the input's own voxels, centre included): out[o] = sum_k feats[nbr[o, k]] @ weight[k] over
+  // nbr[o, k] >= 0, without pair lists (an implicit GEMM; deterministic). The backward reads the same
+  // table, which must be symmetric: nbr[o, k] == i <=> nbr[i, K-1-k] == o.
+  m.def("submanifold_conv(Tensor feats, Tensor weight, Tensor nbr) -> Tensor");
+  m.def("_submanifold_conv_backward(Tensor grad_out, Tensor feats, Tensor weight, Tensor nbr, bool[2] output_mask) "
+        "-> (Tensor grad_feats, Tensor grad_weight)");
 
   // ---- point-to-pixel projection ---------------------------------------------------------
   m.set_python_module("m3net.ops.projection");

@@ -49,6 +49,13 @@ def conv_backward(grad=None, **override):
     grad = torch.randn(a[11], 3) if grad is None else grad
     return ops._sparse_conv_backward(grad, *a[:11], a[12], a[13], [True, True])
 
+nbr = kmap.neighbors
+
+def asymmetric(table):
+    table = table.clone()
+    table[4, 0] = 0  # voxel 4 is isolated: voxel 0 does not list it back
+    return table
+
 def bad_ptr(ptr, row, value):
     ptr = ptr.clone()
     ptr[row] = value
@@ -212,6 +219,27 @@ CASES: list[tuple[str, str, tuple[str, str]]] = [
      ("ValueError", r"^m3net\._sparse_conv_backward: `weight` must have 3 dimensions")),
     ("_sparse_conv_backward/slot-kernel", "conv_backward(slot_kernel=kmap.slot_kernel.clone().fill_(-1))",
      ("ValueError", r"^m3net\._sparse_conv_backward: `slot_kernel`\[0\] = -1 is outside")),
+    # ---- submanifold_conv / _submanifold_conv_backward
+    ("submanifold_conv/nbr-too-large", "ops.submanifold_conv(feats, weight, nbr.clone().fill_(9))",
+     ("ValueError", r"m3net.submanifold_conv: `nbr`\[0\] = 9 is outside \[-1, 5\)")),
+    ("submanifold_conv/nbr-below-minus-one", "ops.submanifold_conv(feats, weight, nbr.clone().fill_(-3))",
+     ("ValueError", r"`nbr`\[0\] = -3 is outside \[-1, 5\)")),
+    ("submanifold_conv/nbr-asymmetric", "ops.submanifold_conv(feats, weight, asymmetric(nbr))",
+     ("ValueError", r"m3net.submanifold_conv: `nbr` is not the neighbour table of a symmetric kernel over one voxel set: "
+                    r"nbr\[4, 0\] = 0 but nbr\[0, 26\] = -1 \(expected 4\)")),
+    ("submanifold_conv/nbr-wrong-volume", "ops.submanifold_conv(feats, weight, nbr[:, :8].contiguous())",
+     ("ValueError", r"`nbr` must be \[N, K\] = \[5, 27\]")),
+    ("submanifold_conv/nbr-int64", "ops.submanifold_conv(feats, weight, nbr.long())", ("ValueError", r"`nbr` must be Int")),
+    ("submanifold_conv/dtype-mismatch", "ops.submanifold_conv(feats, weight.double(), nbr)", ("ValueError", r"cast them to one dtype")),
+    ("submanifold_conv/nan-features", "ops.submanifold_conv(feats.clone().fill_(NAN), weight, nbr)",
+     ("result", "torch.isnan(out).all()")),
+    ("submanifold_conv/empty", "ops.submanifold_conv(feats[:0], weight, nbr[:0])", ("result", "out.shape == (0, 3)")),
+    ("_submanifold_conv_backward/nbr-too-large", "ops._submanifold_conv_backward(torch.randn(5, 3), feats, weight, nbr.clone().fill_(5), [True, True])",
+     ("ValueError", r"^m3net\._submanifold_conv_backward: `nbr`\[0\] = 5 is outside \[-1, 5\)")),
+    ("_submanifold_conv_backward/grad-shape", "ops._submanifold_conv_backward(torch.randn(5, 4), feats, weight, nbr, [True, True])",
+     ("ValueError", r"^m3net\._submanifold_conv_backward: `grad_out` must be \[N=5, Cout=3\]")),
+    ("_submanifold_conv_backward/asymmetric", "ops._submanifold_conv_backward(torch.randn(5, 3), feats, weight, asymmetric(nbr), [True, False])",
+     ("ValueError", r"^m3net\._submanifold_conv_backward: `nbr` is not the neighbour table")),
     # ---- project_points / sample_image_features / _sample_image_features_backward
     ("project_points/nan-points", "ops.project_points(torch.full((5, 3), NAN), mats, hw, 0.0)",
      ("result", "out[0].numel() == 0")),  # a NaN point is in no image
@@ -407,6 +435,14 @@ CUDA_CASES = [
      "in_idx=kmap.in_idx.cuda(), out_idx=kmap.out_idx.cuda().fill_(9), in_ptr=kmap.in_ptr.cuda(), in_pos=kmap.in_pos.cuda(), "
      "out_ptr=kmap.out_ptr.cuda(), out_pos=kmap.out_pos.cuda(), slot_kernel=kmap.slot_kernel.cuda())",
      r"^m3net\._sparse_conv_backward: `out_idx`\[0\] = 9 is outside \[-1, 5\)"),
+    ("submanifold_conv", "ops.submanifold_conv(torch.randn(5, 16, device='cuda', dtype=torch.half), "
+     "torch.randn(27, 16, 16, device='cuda', dtype=torch.half), nbr.cuda().fill_(9))",
+     r"m3net.submanifold_conv: `nbr`\[0\] = 9 is outside \[-1, 5\)"),
+    ("submanifold_conv-chunked", "ops.submanifold_conv(feats.cuda(), weight.cuda(), nbr.cuda().fill_(9))",
+     r"m3net.submanifold_conv: `nbr`\[0\] = 9 is outside \[-1, 5\)"),
+    ("_submanifold_conv_backward", "ops._submanifold_conv_backward(torch.randn(5, 16, device='cuda', dtype=torch.half), "
+     "torch.randn(5, 16, device='cuda', dtype=torch.half), torch.randn(27, 16, 16, device='cuda', dtype=torch.half), "
+     "nbr.cuda().fill_(7), [True, True])", r"^m3net\._submanifold_conv_backward: `nbr`\[0\] = 7 is outside \[-1, 5\)"),
     ("sample_image_features", "ops.sample_image_features(maps.cuda(), cam.cuda(), uv.cuda() * NAN, hw.cuda())",
      r"non-finite pixel coordinate"),
     ("serialize", "ops.serialize(coords.abs().cuda(), 'hilbert', 2)", r"m3net.serialize: coords row 4 = \(1, 5, 5, 5\)"),
@@ -415,7 +451,10 @@ CUDA_CASES = [
 
 # The device-side assert's own text (printed by the CUDA runtime, not in the Python exception) of
 # the cases whose kernels serve more than one op: it must name the op that ran them.
-CUDA_DEVICE_MESSAGES = {"sparse_conv": r"m3net\.sparse_conv: in_", "_sparse_conv_backward": r"m3net\._sparse_conv_backward: in_"}
+CUDA_DEVICE_MESSAGES = {"sparse_conv": r"m3net\.sparse_conv: in_", "_sparse_conv_backward": r"m3net\._sparse_conv_backward: in_",
+                        "submanifold_conv": r"m3net\.submanifold_conv: nbr value",
+                        "submanifold_conv-chunked": r"m3net\.submanifold_conv: nbr value",
+                        "_submanifold_conv_backward": r"m3net\._submanifold_conv_backward: nbr value"}
 
 # The child prints the exception's class hierarchy, so a subclass counts as its base: torch 2.11
 # raises a device-side assert as torch.AcceleratorError, a RuntimeError subclass.

@@ -181,7 +181,7 @@ at::Tensor gather_cpu(const at::Tensor& src, const at::Tensor& idx_in, ConvOp op
       } else if (i == -1) {
         std::memset(d + r * row_bytes, 0, row_bytes);
       } else {
-        index_out_of_range(conv_op_name(op), "in_idx/out_idx", r, i, -1, n);
+        index_out_of_range(conv_op_name(op), gather_index_name(op), r, i, -1, n);
       }
     }
   });
@@ -254,6 +254,8 @@ std::tuple<at::Tensor, at::Tensor> sparse_conv_backward_cpu(
 }
 
 }  // namespace
+
+const RowKernels& cpu_row_kernels() { return kCpuRowKernels; }
 
 TORCH_LIBRARY_IMPL(m3net, CPU, m) {
   m.impl("sparse_conv", &sparse_conv_cpu);

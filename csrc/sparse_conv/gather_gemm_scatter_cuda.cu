@@ -30,6 +30,18 @@ constexpr int64_t kMaxBlocks = 65535 * 4;
     }                                                                          \
   } while (0)
 
+// The gather also serves submanifold_conv's chunked path, where the index is the neighbour table.
+#define M3NET_GATHER_DEVICE_CHECK(op, cond)                                                          \
+  do {                                                                                               \
+    if ((op) == ConvOp::kSubmanifold) {                                                              \
+      M3NET_DEVICE_CHECK(cond, M3NET_SUBMANIFOLD_CONV_OP ": nbr value outside [-1, rows)");          \
+    } else if ((op) == ConvOp::kSubmanifoldBackward) {                                               \
+      M3NET_DEVICE_CHECK(cond, M3NET_SUBMANIFOLD_CONV_BACKWARD_OP ": nbr value outside [-1, rows)"); \
+    } else {                                                                                         \
+      M3NET_CONV_DEVICE_CHECK(op, cond, "in_idx/out_idx value outside [-1, rows)");                  \
+    }                                                                                                \
+  } while (0)
+
 // Rows are processed by 2^lane_bits consecutive threads each (lanes = smallest power of two
 // covering a row's vectors, at most a warp), so short rows (32 fp16 channels = 4 x 16 bytes) still
 // keep every thread of a block busy.
@@ -57,7 +69,7 @@ __global__ void gather_rows_kernel(const V* __restrict__ src, const int32_t* __r
   for (int64_t r = blockIdx.x * rows_per_block + (threadIdx.x >> lane_bits); r < rows;
        r += static_cast<int64_t>(gridDim.x) * rows_per_block) {
     const int32_t s = idx[r];
-    M3NET_CONV_DEVICE_CHECK(op, s >= -1 && s < num_src, "in_idx/out_idx value outside [-1, rows)");
+    M3NET_GATHER_DEVICE_CHECK(op, s >= -1 && s < num_src);
     V* d = dst + r * words_per_row;
     if (s >= 0) {
       const V* sp = src + static_cast<int64_t>(s) * words_per_row;
@@ -262,6 +274,8 @@ std::tuple<at::Tensor, at::Tensor> sparse_conv_backward_cuda(
 }
 
 }  // namespace
+
+const RowKernels& cuda_row_kernels() { return kCudaRowKernels; }
 
 TORCH_LIBRARY_IMPL(m3net, CUDA, m) {
   m.impl("sparse_conv", &sparse_conv_cuda);

@@ -382,6 +382,55 @@ inline void check_sparse_conv_grad_out(const at::Tensor& grad_out, const at::Ten
                     "], got ", grad_out.sizes());
 }
 
+// The neighbour table of submanifold_conv is its own transpose up to the offset order
+// (nbr[o, k] == i  <=>  nbr[i, K-1-k] == o), which the backward relies on; a table built from other
+// voxels, or with an asymmetric kernel, is refused naming one entry that breaks it. Values first
+// checked to lie in [-1, N).
+inline void check_neighbor_table_symmetric(const at::Tensor& nbr, const char* op) {
+  const int64_t volume = nbr.size(1);
+  if (nbr.numel() == 0) return;
+  const auto flat = nbr.reshape(-1).to(at::kLong);
+  const auto position = at::arange(flat.size(0), flat.options());
+  const auto row = position.div(volume, "floor");
+  const auto mirrored = (volume - 1) - position.remainder(volume);
+  const auto back = flat.index_select(0, flat.clamp_min(0) * volume + mirrored);
+  const auto bad = flat.ge(0).logical_and_(back.ne(row));
+  if (!bad.any().item<bool>()) return;
+  const int64_t first = bad.nonzero()[0][0].item<int64_t>();
+  const int64_t o = first / volume, k = first % volume, i = flat[first].item<int64_t>();
+  TORCH_CHECK_VALUE(false, op, ": `nbr` is not the neighbour table of a symmetric kernel over one voxel set: nbr[", o,
+                    ", ", k, "] = ", i, " but nbr[", i, ", ", volume - 1 - k, "] = ", back[first].item<int64_t>(),
+                    " (expected ", o, "); build it with kernel_map_neighbors from the input's own coordinates");
+}
+
+// submanifold_conv and its backward: feats [N, Cin], weight [K, Cin, Cout] of feats' dtype, nbr
+// int32 [N, K] on the same device; nbr's values (in [-1, N), symmetric) on the host where
+// host_value_checks says so, else by the CUDA kernels as they read them.
+inline void check_submanifold_conv_inputs(const at::Tensor& feats, const at::Tensor& weight, const at::Tensor& nbr,
+                                          const char* op) {
+  const auto dt = feats.scalar_type();
+  TORCH_CHECK_VALUE(dt == at::kFloat || dt == at::kDouble || dt == at::kHalf || dt == at::kBFloat16, op,
+                    ": `feats` must be float32/float64/float16/bfloat16, got ", c10::toString(dt));
+  check_dim(feats, 2, op, "feats");
+  check_dim(weight, 3, op, "weight");
+  TORCH_CHECK_VALUE(weight.scalar_type() == dt, op, ": `weight` is ", c10::toString(weight.scalar_type()),
+                    " but `feats` is ", c10::toString(dt), "; cast them to one dtype");
+  TORCH_CHECK_VALUE(weight.size(1) == feats.size(1), op, ": `weight` is [K, Cin, Cout] = ", weight.sizes(),
+                    " but `feats` has ", feats.size(1), " channels");
+  check_dtype(nbr, at::kInt, op, "nbr");
+  check_dim(nbr, 2, op, "nbr");
+  check_same_device(feats, weight, op, "feats", "weight");
+  check_same_device(feats, nbr, op, "feats", "nbr");
+  TORCH_CHECK_VALUE(nbr.size(0) == feats.size(0) && nbr.size(1) == weight.size(0), op,
+                    ": `nbr` must be [N, K] = [", feats.size(0), ", ", weight.size(0), "] for feats ", feats.sizes(),
+                    " and weight ", weight.sizes(), ", got ", nbr.sizes());
+  TORCH_CHECK_VALUE(feats.size(0) <= kMaxRows, op, ": at most 2^31 - 1 rows per tensor");
+  if (host_value_checks(nbr)) {
+    check_values_in_range(nbr, -1, feats.size(0), op, "nbr");
+    check_neighbor_table_symmetric(nbr, op);
+  }
+}
+
 // ---- point-to-pixel projection -------------------------------------------------------------
 
 inline void check_image_hw(const at::Tensor& image_hw, int64_t num_cameras, const char* op) {

@@ -75,6 +75,9 @@ class KernelMap:
         kernel_volume: K, the first dimension of the weight.
         identity_offset: weight index applied row to row (submanifold centre), or -1.
         pair_counts: pairs per kernel offset (``K`` entries; 0 for the identity offset).
+        neighbors: int32 ``[num_out, K]`` neighbour table of a submanifold map (centre
+            included; -1 = none), from which :func:`m3net.ops.sparse_conv.submanifold_conv`
+            computes the same convolution without the pair lists; None for other maps.
     """
 
     in_idx: Tensor
@@ -92,12 +95,16 @@ class KernelMap:
     kernel_volume: int
     identity_offset: int
     pair_counts: tuple[int, ...]
+    neighbors: Tensor | None = None
 
     def transposed(self) -> "KernelMap":
-        """The same pairs read backwards (output -> input): the transposed convolution's map."""
+        """The same pairs read backwards (output -> input): the transposed convolution's map.
+
+        The neighbour table is dropped: read backwards it pairs each offset with the mirrored weight.
+        """
         return dataclasses.replace(
             self, in_idx=self.out_idx, out_idx=self.in_idx, in_ptr=self.out_ptr, in_pos=self.out_pos,
-            out_ptr=self.in_ptr, out_pos=self.in_pos, num_in=self.num_out, num_out=self.num_in,
+            out_ptr=self.in_ptr, out_pos=self.in_pos, num_in=self.num_out, num_out=self.num_in, neighbors=None,
         )
 
     @property
@@ -273,7 +280,8 @@ def build_submanifold_map(
         nbr = kernel_map_neighbors(table, coords, kernel_size, dilation)
         centre = kernel_size**3 // 2
         kernel_index, in_rows, out_rows, counts = pairs_from_neighbors(nbr, exclude=centre)
-        return pack_pairs(kernel_index, in_rows, out_rows, counts, num, num, identity_offset=centre)
+        kmap = pack_pairs(kernel_index, in_rows, out_rows, counts, num, num, identity_offset=centre)
+        return dataclasses.replace(kmap, neighbors=nbr)
 
 
 def downsample_offsets(coords: Tensor, coarse_of_row: Tensor, stride: int) -> Tensor:

@@ -12,15 +12,55 @@ Conventions (identical on CPU and CUDA):
 - ``deterministic=True`` (the default) sums each output row's products in registers in a fixed
   order and writes it once (bitwise reproducible, no atomics); ``False`` lets CUDA scatter them
   with float atomics instead. The CPU backend is always deterministic.
+
+Two algorithms compute a submanifold convolution (a map with a neighbour table):
+- ``pair-gemm``: gather the pairs' rows, one batched GEMM per slot group, reduce into the output
+  rows (``torch.ops.m3net.sparse_conv``); the only one for strided and transposed maps;
+- ``implicit-gemm``: each output tile gathers its neighbours' rows while it is computed, straight
+  from the neighbour table (``torch.ops.m3net.submanifold_conv``): no pair temporaries, one kernel
+  per pass, always deterministic; tensor cores for fp16/bf16 with channels a multiple of 16.
+``auto`` (the default) takes the implicit GEMM where its tensor-core kernels apply (CUDA, fp16 or
+bf16, both channel counts multiples of 16) and the pair GEMM elsewhere;
+:func:`use_conv_algorithm` forces one for a block of code (benchmarks, tests).
 """
 from __future__ import annotations
+
+from contextlib import contextmanager
+from contextvars import ContextVar
+from typing import Iterator
 
 import torch
 from torch import Tensor
 
 from .kernel_map import KernelMap
 
-__all__ = ["sparse_conv"]
+__all__ = ["CONV_ALGORITHMS", "sparse_conv", "submanifold_conv", "use_conv_algorithm"]
+
+CONV_ALGORITHMS = ("auto", "pair-gemm", "implicit-gemm")
+_ALGORITHM: ContextVar[str] = ContextVar("m3net_conv_algorithm", default="auto")
+
+
+@contextmanager
+def use_conv_algorithm(name: str) -> Iterator[None]:
+    """Compute submanifold convolutions inside the block with algorithm ``name`` (see the module
+    docstring); strided and transposed convolutions always use the pair GEMM."""
+    if name not in CONV_ALGORITHMS:
+        raise ValueError(f"unknown sparse-convolution algorithm {name!r}; choose from {list(CONV_ALGORITHMS)}")
+    token = _ALGORITHM.set(name)
+    try:
+        yield
+    finally:
+        _ALGORITHM.reset(token)
+
+
+def _use_implicit_gemm(feats: Tensor, weight: Tensor, dtype: torch.dtype, kernel_map: KernelMap) -> bool:
+    if kernel_map.neighbors is None:
+        return False
+    algorithm = _ALGORITHM.get()
+    if algorithm != "auto":
+        return algorithm == "implicit-gemm"
+    return (feats.device.type == "cuda" and dtype in (torch.float16, torch.bfloat16)
+            and weight.shape[1] % 16 == 0 and weight.shape[2] % 16 == 0)
 
 
 def _compute_dtype(feats: Tensor, weight: Tensor) -> torch.dtype:
@@ -46,6 +86,8 @@ def sparse_conv(feats: Tensor, weight: Tensor, kernel_map: KernelMap, determinis
     """
     dtype = _compute_dtype(feats, weight)
     m = kernel_map
+    if _use_implicit_gemm(feats, weight, dtype, m):
+        return submanifold_conv(feats.to(dtype), weight.to(dtype), m.neighbors)
     return torch.ops.m3net.sparse_conv.default(
         feats.to(dtype),
         weight.to(dtype),
@@ -110,3 +152,52 @@ def _sparse_conv_backward(ctx, grad_out):
 
 
 torch.library.register_autograd("m3net::sparse_conv", _sparse_conv_backward, setup_context=_sparse_conv_setup)
+
+
+def submanifold_conv(feats: Tensor, weight: Tensor, neighbors: Tensor) -> Tensor:
+    """The submanifold convolution from its neighbour table (an implicit GEMM, deterministic).
+
+    Args:
+        feats: ``[N, Cin]``; weight: ``[K, Cin, Cout]`` of the same dtype.
+        neighbors: int32 ``[N, K]``, :func:`m3net.ops.kernel_map.kernel_map_neighbors` of the
+            input's own voxels (centre included, -1 = no neighbour). The backward relies on such a
+            table being symmetric (``nbr[o, k] == i`` exactly when ``nbr[i, K-1-k] == o``); the CPU
+            checks it, CUDA with ``M3NET_CHECK_INDICES=1``.
+
+    Returns:
+        ``[N, Cout]``: ``out[o] = sum_k feats[nbr[o, k]] @ weight[k]``. Differentiable in ``feats``
+        and ``weight``.
+    """
+    return torch.ops.m3net.submanifold_conv.default(feats, weight, neighbors)
+
+
+@torch.library.register_fake("m3net::submanifold_conv")
+def _submanifold_conv_fake(feats, weight, nbr):
+    torch._check(weight.shape[1] == feats.shape[1], lambda: "m3net.submanifold_conv: weight/feats channel mismatch")
+    torch._check(nbr.shape[0] == feats.shape[0], lambda: "m3net.submanifold_conv: nbr/feats row mismatch")
+    return feats.new_empty((feats.shape[0], weight.shape[2]))
+
+
+@torch.library.register_fake("m3net::_submanifold_conv_backward")
+def _submanifold_conv_backward_fake(grad_out, feats, weight, nbr, output_mask):
+    grad_feats = feats.new_empty(feats.shape) if output_mask[0] else feats.new_empty((0,))
+    grad_weight = weight.new_empty(weight.shape) if output_mask[1] else weight.new_empty((0,))
+    return grad_feats, grad_weight
+
+
+def _submanifold_conv_setup(ctx, inputs, output):
+    feats, weight, nbr = inputs
+    ctx.kind = layer_kind(weight.shape[0], 0, feats.shape[0], feats.shape[0])
+    ctx.save_for_backward(feats, weight, nbr)
+
+
+def _submanifold_conv_backward(ctx, grad_out):
+    feats, weight, nbr = ctx.saved_tensors
+    mask = [ctx.needs_input_grad[0], ctx.needs_input_grad[1]]
+    with torch.profiler.record_function(f"m3net::layer/{ctx.kind}"):
+        grad_feats, grad_weight = torch.ops.m3net._submanifold_conv_backward.default(grad_out, feats, weight, nbr, mask)
+    return (grad_feats if mask[0] else None, grad_weight if mask[1] else None, None)
+
+
+torch.library.register_autograd("m3net::submanifold_conv", _submanifold_conv_backward,
+                                setup_context=_submanifold_conv_setup)

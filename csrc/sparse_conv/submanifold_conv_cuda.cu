@@ -1,0 +1,428 @@
+// CUDA leaf kernels of submanifold_conv (see sparse_conv.h): tensor-core implicit GEMMs over the
+// neighbour table, for fp16/bf16 features with channel counts that are multiples of 16.
+//
+// conv:        out[o] = sum_k src[nbr[o, k]] @ w[k]. A block owns 64 output rows x BN output
+//              channels and keeps them in fp32 accumulator fragments for the whole sum: for each
+//              offset k it reads the 64 table entries, skips k when none of them has a neighbour,
+//              and otherwise gathers the neighbours' rows straight into the shared-memory A tile
+//              (zeros for -1), so there is no [pairs, C] temporary and each output row is written
+//              once, in a fixed order of k (deterministic).
+// weight_grad: grad_w[k] = sum_o src[nbr[o, k]]^T grad[o]. A block owns one (k, TM x TN) tile of
+//              the weight over one range of output rows; the ranges' fp32 partial tiles are
+//              summed afterwards (no atomics: deterministic).
+// Other dtypes and channel counts use the chunked gather + GEMM leaf (submanifold_conv.cpp).
+#include <ATen/ATen.h>
+#include <c10/cuda/CUDAFunctions.h>
+#include <c10/cuda/CUDAGuard.h>
+#include <cuda_runtime.h>
+#include <cuda_bf16.h>
+#include <cuda_fp16.h>
+#include <mma.h>
+#include <torch/library.h>
+
+#include <algorithm>
+#include <cstdint>
+#include <initializer_list>
+#include <type_traits>
+
+#include "m3net/cuda_launch.cuh"
+#include "sparse_conv.h"
+
+namespace m3net {
+namespace {
+
+namespace wmma = nvcuda::wmma;
+
+#define M3NET_NBR_DEVICE_CHECK(op, cond)                                                             \
+  do {                                                                                               \
+    if ((op) == ConvOp::kSubmanifoldBackward) {                                                      \
+      M3NET_DEVICE_CHECK(cond, M3NET_SUBMANIFOLD_CONV_BACKWARD_OP ": nbr value outside [-1, rows)"); \
+    } else {                                                                                         \
+      M3NET_DEVICE_CHECK(cond, M3NET_SUBMANIFOLD_CONV_OP ": nbr value outside [-1, rows)");          \
+    }                                                                                                \
+  } while (0)
+
+// The CUDA type the tensor cores take for each ATen half type (same bits).
+template <typename scalar_t>
+struct TensorCoreType;
+template <>
+struct TensorCoreType<at::Half> {
+  using type = __half;
+};
+template <>
+struct TensorCoreType<at::BFloat16> {
+  using type = __nv_bfloat16;
+};
+
+// Padding (in elements) of every shared-memory row: keeps the fragment loads off a single bank
+// while each 16-row block stays 32-byte aligned, as wmma::load_matrix_sync requires.
+constexpr int kPad = 8;
+constexpr int kVec = 8;  // 16-byte words of 8 half-precision values
+constexpr int kConvRows = 64;
+constexpr int kGradRows = 32;
+
+template <typename scalar_t>
+struct alignas(16) Word {
+  scalar_t v[kVec];
+};
+
+__device__ __forceinline__ uint4 load_word(const void* p) { return *reinterpret_cast<const uint4*>(p); }
+__device__ __forceinline__ void store_word(void* p, uint4 v) { *reinterpret_cast<uint4*>(p) = v; }
+
+// 4 warps over a 64 x BN tile: 2 x 2 warps of 32 x BN/2 (BN >= 32), or 4 x 1 of 16 x 16 (BN == 16).
+template <int BN>
+struct ConvTiling {
+  static constexpr int kWarpsN = BN >= 32 ? 2 : 1;
+  static constexpr int kWarpsM = 4 / kWarpsN;
+  static constexpr int kWarpRows = kConvRows / kWarpsM;
+  static constexpr int kWarpCols = BN / kWarpsN;
+  static constexpr int kFragsM = kWarpRows / 16;
+  static constexpr int kFragsN = kWarpCols / 16;
+  static constexpr int kThreads = 128;
+};
+
+template <typename scalar_t, int BN, int BK>
+__global__ void __launch_bounds__(128)
+    neighbor_conv_kernel(const scalar_t* __restrict__ src, const scalar_t* __restrict__ w,
+                         const int32_t* __restrict__ nbr, scalar_t* __restrict__ out, int64_t rows, int64_t volume,
+                         int64_t in_channels, int64_t out_channels, ConvOp op) {
+  using T = typename TensorCoreType<scalar_t>::type;
+  using Tiling = ConvTiling<BN>;
+  constexpr int kLdA = BK + kPad, kLdB = BN + kPad, kLdC = BN + 4;
+  constexpr int kOperandBytes = (kConvRows * kLdA + BK * kLdB) * static_cast<int>(sizeof(T));
+  constexpr int kResultBytes = kConvRows * kLdC * static_cast<int>(sizeof(float));
+  __shared__ __align__(128) unsigned char smem[kOperandBytes > kResultBytes ? kOperandBytes : kResultBytes];
+  __shared__ int32_t neighbor[kConvRows];
+  T* a_tile = reinterpret_cast<T*>(smem);
+  T* b_tile = a_tile + kConvRows * kLdA;
+  float* c_tile = reinterpret_cast<float*>(smem);
+
+  const int tid = threadIdx.x, warp = tid / 32;
+  const int warp_m = warp / Tiling::kWarpsN, warp_n = warp % Tiling::kWarpsN;
+  const int64_t row0 = static_cast<int64_t>(blockIdx.x) * kConvRows;
+  const int64_t col0 = static_cast<int64_t>(blockIdx.y) * BN;
+
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ < 800
+  if constexpr (std::is_same_v<scalar_t, at::BFloat16>) {
+    __trap();  // the host never launches bf16 tensor-core kernels below sm_80
+  } else
+#endif
+  {
+    wmma::fragment<wmma::accumulator, 16, 16, 16, float> acc[Tiling::kFragsM][Tiling::kFragsN];
+#pragma unroll
+    for (int i = 0; i < Tiling::kFragsM; ++i)
+#pragma unroll
+      for (int j = 0; j < Tiling::kFragsN; ++j) wmma::fill_fragment(acc[i][j], 0.0f);
+
+    for (int64_t k = 0; k < volume; ++k) {
+      bool any = false;
+      for (int t = tid; t < kConvRows; t += Tiling::kThreads) {
+        const int64_t o = row0 + t;
+        int32_t i = -1;
+        if (o < rows) {
+          i = nbr[o * volume + k];
+          M3NET_NBR_DEVICE_CHECK(op, i >= -1 && i < rows);
+        }
+        neighbor[t] = i;
+        any |= i >= 0;
+      }
+      if (!__syncthreads_or(any)) continue;  // no row of this tile has offset k: skip its GEMM
+      for (int64_t c0 = 0; c0 < in_channels; c0 += BK) {
+        for (int v = tid; v < kConvRows * (BK / kVec); v += Tiling::kThreads) {
+          const int r = v / (BK / kVec), c = (v % (BK / kVec)) * kVec;
+          const int32_t i = neighbor[r];
+          store_word(a_tile + r * kLdA + c,
+                     i >= 0 ? load_word(src + static_cast<int64_t>(i) * in_channels + c0 + c) : make_uint4(0, 0, 0, 0));
+        }
+        for (int v = tid; v < BK * (BN / kVec); v += Tiling::kThreads) {
+          const int r = v / (BN / kVec), c = (v % (BN / kVec)) * kVec;
+          store_word(b_tile + r * kLdB + c, load_word(w + (k * in_channels + c0 + r) * out_channels + col0 + c));
+        }
+        __syncthreads();
+#pragma unroll
+        for (int kk = 0; kk < BK; kk += 16) {
+          wmma::fragment<wmma::matrix_a, 16, 16, 16, T, wmma::row_major> a[Tiling::kFragsM];
+          wmma::fragment<wmma::matrix_b, 16, 16, 16, T, wmma::row_major> b[Tiling::kFragsN];
+#pragma unroll
+          for (int i = 0; i < Tiling::kFragsM; ++i)
+            wmma::load_matrix_sync(a[i], a_tile + (warp_m * Tiling::kWarpRows + i * 16) * kLdA + kk, kLdA);
+#pragma unroll
+          for (int j = 0; j < Tiling::kFragsN; ++j)
+            wmma::load_matrix_sync(b[j], b_tile + kk * kLdB + warp_n * Tiling::kWarpCols + j * 16, kLdB);
+#pragma unroll
+          for (int i = 0; i < Tiling::kFragsM; ++i)
+#pragma unroll
+            for (int j = 0; j < Tiling::kFragsN; ++j) wmma::mma_sync(acc[i][j], a[i], b[j], acc[i][j]);
+        }
+        __syncthreads();
+      }
+    }
+
+    __syncthreads();  // the operand tiles become the result tile
+#pragma unroll
+    for (int i = 0; i < Tiling::kFragsM; ++i)
+#pragma unroll
+      for (int j = 0; j < Tiling::kFragsN; ++j)
+        wmma::store_matrix_sync(c_tile + (warp_m * Tiling::kWarpRows + i * 16) * kLdC + warp_n * Tiling::kWarpCols + j * 16,
+                                acc[i][j], kLdC, wmma::mem_row_major);
+    __syncthreads();
+    for (int v = tid; v < kConvRows * (BN / kVec); v += Tiling::kThreads) {
+      const int r = v / (BN / kVec), c = (v % (BN / kVec)) * kVec;
+      const int64_t o = row0 + r;
+      if (o >= rows) continue;
+      Word<scalar_t> word;
+#pragma unroll
+      for (int e = 0; e < kVec; ++e) word.v[e] = static_cast<scalar_t>(c_tile[r * kLdC + c + e]);
+      *reinterpret_cast<Word<scalar_t>*>(out + o * out_channels + col0 + c) = word;
+    }
+  }
+}
+
+// Warps over a TM x TN weight tile: up to 2 x 2 warps, each 16 or 32 wide per side.
+template <int TM, int TN>
+struct GradTiling {
+  static constexpr int kWarpsM = TM >= 32 ? 2 : 1;
+  static constexpr int kWarpsN = TN >= 32 ? 2 : 1;
+  static constexpr int kWarpRows = TM / kWarpsM;
+  static constexpr int kWarpCols = TN / kWarpsN;
+  static constexpr int kFragsM = kWarpRows / 16;
+  static constexpr int kFragsN = kWarpCols / 16;
+  static constexpr int kThreads = 32 * kWarpsM * kWarpsN;
+};
+
+// partial[split, k, m0:m0+TM, n0:n0+TN] = sum over the split's rows o of src[nbr[o, k], m]^T grad[o, n].
+template <typename scalar_t, int TM, int TN>
+__global__ void __launch_bounds__(128)
+    neighbor_weight_grad_kernel(const scalar_t* __restrict__ src, const scalar_t* __restrict__ grad,
+                                const int32_t* __restrict__ nbr, float* __restrict__ partial, int64_t rows,
+                                int64_t volume, int64_t in_channels, int64_t out_channels, int64_t rows_per_split,
+                                ConvOp op) {
+  using T = typename TensorCoreType<scalar_t>::type;
+  using Tiling = GradTiling<TM, TN>;
+  constexpr int kLdA = TM + kPad, kLdB = TN + kPad;
+  __shared__ __align__(128) T a_tile[kGradRows * kLdA];
+  __shared__ __align__(128) T b_tile[kGradRows * kLdB];
+  __shared__ int32_t neighbor[kGradRows];
+
+  const int tid = threadIdx.x, warp = tid / 32;
+  const int warp_m = warp / Tiling::kWarpsN, warp_n = warp % Tiling::kWarpsN;
+  const int64_t split = blockIdx.x, k = blockIdx.y;
+  const int64_t tiles_n = out_channels / TN;
+  const int64_t m0 = (blockIdx.z / tiles_n) * TM, n0 = (blockIdx.z % tiles_n) * TN;
+  const int64_t begin = split * rows_per_split;
+  const int64_t end = begin + rows_per_split < rows ? begin + rows_per_split : rows;
+
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ < 800
+  if constexpr (std::is_same_v<scalar_t, at::BFloat16>) {
+    __trap();
+  } else
+#endif
+  {
+    wmma::fragment<wmma::accumulator, 16, 16, 16, float> acc[Tiling::kFragsM][Tiling::kFragsN];
+#pragma unroll
+    for (int i = 0; i < Tiling::kFragsM; ++i)
+#pragma unroll
+      for (int j = 0; j < Tiling::kFragsN; ++j) wmma::fill_fragment(acc[i][j], 0.0f);
+
+    for (int64_t o0 = begin; o0 < end; o0 += kGradRows) {
+      bool any = false;
+      for (int t = tid; t < kGradRows; t += Tiling::kThreads) {
+        const int64_t o = o0 + t;
+        int32_t i = -1;
+        if (o < end) {
+          i = nbr[o * volume + k];
+          M3NET_NBR_DEVICE_CHECK(op, i >= -1 && i < rows);
+        }
+        neighbor[t] = i;
+        any |= i >= 0;
+      }
+      if (!__syncthreads_or(any)) continue;
+      for (int v = tid; v < kGradRows * (TM / kVec); v += Tiling::kThreads) {
+        const int r = v / (TM / kVec), c = (v % (TM / kVec)) * kVec;
+        const int32_t i = neighbor[r];
+        store_word(a_tile + r * kLdA + c,
+                   i >= 0 ? load_word(src + static_cast<int64_t>(i) * in_channels + m0 + c) : make_uint4(0, 0, 0, 0));
+      }
+      // Rows without a neighbour contribute nothing; zeroing their gradient too keeps an inf or
+      // NaN there out of the sum, as the pair lists (which omit such rows) do.
+      for (int v = tid; v < kGradRows * (TN / kVec); v += Tiling::kThreads) {
+        const int r = v / (TN / kVec), c = (v % (TN / kVec)) * kVec;
+        store_word(b_tile + r * kLdB + c,
+                   neighbor[r] >= 0 ? load_word(grad + (o0 + r) * out_channels + n0 + c) : make_uint4(0, 0, 0, 0));
+      }
+      __syncthreads();
+#pragma unroll
+      for (int kk = 0; kk < kGradRows; kk += 16) {
+        // A^T (channels x rows) is the row-major [rows, channels] tile read column-major.
+        wmma::fragment<wmma::matrix_a, 16, 16, 16, T, wmma::col_major> a[Tiling::kFragsM];
+        wmma::fragment<wmma::matrix_b, 16, 16, 16, T, wmma::row_major> b[Tiling::kFragsN];
+#pragma unroll
+        for (int i = 0; i < Tiling::kFragsM; ++i)
+          wmma::load_matrix_sync(a[i], a_tile + kk * kLdA + warp_m * Tiling::kWarpRows + i * 16, kLdA);
+#pragma unroll
+        for (int j = 0; j < Tiling::kFragsN; ++j)
+          wmma::load_matrix_sync(b[j], b_tile + kk * kLdB + warp_n * Tiling::kWarpCols + j * 16, kLdB);
+#pragma unroll
+        for (int i = 0; i < Tiling::kFragsM; ++i)
+#pragma unroll
+          for (int j = 0; j < Tiling::kFragsN; ++j) wmma::mma_sync(acc[i][j], a[i], b[j], acc[i][j]);
+      }
+      __syncthreads();
+    }
+
+    float* dst = partial + ((split * volume + k) * in_channels + m0) * out_channels + n0;
+#pragma unroll
+    for (int i = 0; i < Tiling::kFragsM; ++i)
+#pragma unroll
+      for (int j = 0; j < Tiling::kFragsN; ++j)
+        wmma::store_matrix_sync(dst + (warp_m * Tiling::kWarpRows + i * 16) * out_channels + warp_n * Tiling::kWarpCols + j * 16,
+                                acc[i][j], out_channels, wmma::mem_row_major);
+  }
+}
+
+// The widest tile side (64, 32 or 16) that divides `channels`.
+int tile_side(int64_t channels) { return channels % 64 == 0 ? 64 : (channels % 32 == 0 ? 32 : 16); }
+
+// The current device's compute capability (major) and SM count, read once per device.
+struct DeviceInfo {
+  int major = 0;
+  int sm_count = 0;
+};
+
+DeviceInfo current_device_info() {
+  static DeviceInfo cache[64];
+  const int device = c10::cuda::current_device();
+  TORCH_INTERNAL_ASSERT(device >= 0 && device < 64);
+  DeviceInfo& info = cache[device];
+  if (info.sm_count == 0) {
+    C10_CUDA_CHECK(cudaDeviceGetAttribute(&info.major, cudaDevAttrComputeCapabilityMajor, device));
+    C10_CUDA_CHECK(cudaDeviceGetAttribute(&info.sm_count, cudaDevAttrMultiProcessorCount, device));
+  }
+  return info;
+}
+
+bool aligned16(const at::Tensor& t) { return reinterpret_cast<uintptr_t>(t.const_data_ptr()) % 16 == 0; }
+
+// Whether the tensor-core kernels take these operands: fp16 (sm_70+) or bf16 (sm_80+), both
+// channel counts multiples of 16, 16-byte aligned rows.
+bool tensor_cores_apply(const at::Tensor& src, int64_t a, int64_t b, std::initializer_list<const at::Tensor*> operands) {
+  const auto dt = src.scalar_type();
+  if (dt != at::kHalf && dt != at::kBFloat16) return false;
+  if (a % 16 != 0 || b % 16 != 0) return false;
+  for (const at::Tensor* t : operands) {
+    if (!aligned16(*t)) return false;
+  }
+  const int major = current_device_info().major;
+  return dt == at::kHalf ? major >= 7 : major >= 8;
+}
+
+template <typename scalar_t, int BN, int BK>
+void launch_conv(const at::Tensor& src, const at::Tensor& w, const at::Tensor& nbr, at::Tensor& out, ConvOp op) {
+  const int64_t n = nbr.size(0), volume = nbr.size(1), a = src.size(1), b = w.size(2);
+  const dim3 grid(static_cast<unsigned>((n + kConvRows - 1) / kConvRows), static_cast<unsigned>(b / BN));
+  cuda::launch_tiled(neighbor_conv_kernel<scalar_t, BN, BK>, grid, ConvTiling<BN>::kThreads,
+                     src.const_data_ptr<scalar_t>(), w.const_data_ptr<scalar_t>(), nbr.const_data_ptr<int32_t>(),
+                     out.data_ptr<scalar_t>(), n, volume, a, b, op);
+}
+
+template <typename scalar_t, int BN>
+void launch_conv_bk(const at::Tensor& src, const at::Tensor& w, const at::Tensor& nbr, at::Tensor& out, ConvOp op) {
+  if (src.size(1) % 32 == 0) {
+    launch_conv<scalar_t, BN, 32>(src, w, nbr, out, op);
+  } else {
+    launch_conv<scalar_t, BN, 16>(src, w, nbr, out, op);
+  }
+}
+
+at::Tensor neighbor_conv_cuda(const at::Tensor& src, const at::Tensor& w, const at::Tensor& nbr, ConvOp op) {
+  const c10::cuda::CUDAGuard device_guard(src.device());
+  const int64_t a = src.size(1), b = w.size(2);
+  if (!tensor_cores_apply(src, a, b, {&src, &w})) return neighbor_conv_by_chunks(src, w, nbr, op, cuda_row_kernels());
+  TORCH_CHECK(b / 16 <= 65535, conv_op_name(op), ": too many output channels for one grid (", b, ")");
+  auto out = at::empty({nbr.size(0), b}, src.options());
+  AT_DISPATCH_SWITCH(src.scalar_type(), "submanifold_conv_cuda",
+                     AT_DISPATCH_CASE(at::kHalf, [&] {
+                       switch (tile_side(b)) {
+                         case 64: launch_conv_bk<scalar_t, 64>(src, w, nbr, out, op); break;
+                         case 32: launch_conv_bk<scalar_t, 32>(src, w, nbr, out, op); break;
+                         default: launch_conv_bk<scalar_t, 16>(src, w, nbr, out, op); break;
+                       }
+                     }) AT_DISPATCH_CASE(at::kBFloat16, [&] {
+                       switch (tile_side(b)) {
+                         case 64: launch_conv_bk<scalar_t, 64>(src, w, nbr, out, op); break;
+                         case 32: launch_conv_bk<scalar_t, 32>(src, w, nbr, out, op); break;
+                         default: launch_conv_bk<scalar_t, 16>(src, w, nbr, out, op); break;
+                       }
+                     }));
+  return out;
+}
+
+template <typename scalar_t, int TM, int TN>
+at::Tensor launch_weight_grad(const at::Tensor& src, const at::Tensor& grad, const at::Tensor& nbr, ConvOp op) {
+  const int64_t n = nbr.size(0), volume = nbr.size(1), a = src.size(1), b = grad.size(1);
+  const int64_t tiles = (a / TM) * (b / TN);
+  // About four blocks per SM over (row range, k, tile); each range at least 8 row steps long.
+  const int64_t target_blocks = 4 * static_cast<int64_t>(current_device_info().sm_count);
+  const int64_t max_splits = std::max<int64_t>(1, (n + 8 * kGradRows - 1) / (8 * kGradRows));
+  const int64_t wanted = std::clamp<int64_t>((target_blocks + volume * tiles - 1) / (volume * tiles), 1, max_splits);
+  const int64_t rows_per_split = ((n + wanted - 1) / wanted + kGradRows - 1) / kGradRows * kGradRows;
+  const int64_t splits = (n + rows_per_split - 1) / rows_per_split;
+  auto partial = at::empty({splits, volume, a, b}, src.options().dtype(at::kFloat));
+  const dim3 grid(static_cast<unsigned>(splits), static_cast<unsigned>(volume), static_cast<unsigned>(tiles));
+  cuda::launch_tiled(neighbor_weight_grad_kernel<scalar_t, TM, TN>, grid, GradTiling<TM, TN>::kThreads,
+                     src.const_data_ptr<scalar_t>(), grad.const_data_ptr<scalar_t>(), nbr.const_data_ptr<int32_t>(),
+                     partial.data_ptr<float>(), n, volume, a, b, rows_per_split, op);
+  // A fixed-shape sum over the ranges: the same order every run.
+  return (splits == 1 ? partial.squeeze(0) : partial.sum(0)).to(src.scalar_type());
+}
+
+template <typename scalar_t, int TM>
+at::Tensor launch_weight_grad_tn(const at::Tensor& src, const at::Tensor& grad, const at::Tensor& nbr, ConvOp op) {
+  switch (tile_side(grad.size(1))) {
+    case 64: return launch_weight_grad<scalar_t, TM, 64>(src, grad, nbr, op);
+    case 32: return launch_weight_grad<scalar_t, TM, 32>(src, grad, nbr, op);
+    default: return launch_weight_grad<scalar_t, TM, 16>(src, grad, nbr, op);
+  }
+}
+
+template <typename scalar_t>
+at::Tensor launch_weight_grad_tiles(const at::Tensor& src, const at::Tensor& grad, const at::Tensor& nbr, ConvOp op) {
+  switch (tile_side(src.size(1))) {
+    case 64: return launch_weight_grad_tn<scalar_t, 64>(src, grad, nbr, op);
+    case 32: return launch_weight_grad_tn<scalar_t, 32>(src, grad, nbr, op);
+    default: return launch_weight_grad_tn<scalar_t, 16>(src, grad, nbr, op);
+  }
+}
+
+at::Tensor neighbor_weight_grad_cuda(const at::Tensor& src, const at::Tensor& grad, const at::Tensor& nbr, ConvOp op) {
+  const c10::cuda::CUDAGuard device_guard(src.device());
+  const int64_t a = src.size(1), b = grad.size(1);
+  if (!tensor_cores_apply(src, a, b, {&src, &grad}) || nbr.size(1) > 65535 || (a / 16) * (b / 16) > 65535) {
+    return neighbor_weight_grad_by_chunks(src, grad, nbr, op, cuda_row_kernels());
+  }
+  if (src.scalar_type() == at::kHalf) return launch_weight_grad_tiles<at::Half>(src, grad, nbr, op);
+  return launch_weight_grad_tiles<at::BFloat16>(src, grad, nbr, op);
+}
+
+const NeighborKernels kCudaNeighborKernels{&neighbor_conv_cuda, &neighbor_weight_grad_cuda};
+
+at::Tensor submanifold_conv_cuda(const at::Tensor& feats, const at::Tensor& weight, const at::Tensor& nbr) {
+  const c10::cuda::CUDAGuard device_guard(feats.device());
+  return submanifold_conv_forward(feats, weight, nbr, kCudaNeighborKernels);
+}
+
+std::tuple<at::Tensor, at::Tensor> submanifold_conv_backward_cuda(const at::Tensor& grad_out, const at::Tensor& feats,
+                                                                  const at::Tensor& weight, const at::Tensor& nbr,
+                                                                  std::array<bool, 2> output_mask) {
+  const c10::cuda::CUDAGuard device_guard(feats.device());
+  return submanifold_conv_backward(grad_out, feats, weight, nbr, output_mask, kCudaNeighborKernels);
+}
+
+}  // namespace
+
+TORCH_LIBRARY_IMPL(m3net, CUDA, m) {
+  m.impl("submanifold_conv", &submanifold_conv_cuda);
+  m.impl("_submanifold_conv_backward", &submanifold_conv_backward_cuda);
+}
+
+}  // namespace m3net

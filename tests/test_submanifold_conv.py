@@ -140,6 +140,36 @@ def test_layer_uses_the_table_of_its_own_level(device):
     torch.testing.assert_close(outs[1], outs[0], rtol=1e-4, atol=1e-4)
 
 
+def test_pairs_are_packed_once_on_first_use():
+    coords, *_ = _case("sparse_batch2")
+    packed = build_submanifold_map(coords, 3)
+    calls = []
+
+    def pack():
+        calls.append(1)
+        return packed.pairs
+
+    lazy = m3net.ops.kernel_map.KernelMap(len(coords), len(coords), 27, 13, pack, neighbors=packed.neighbors)
+    assert not lazy.pairs_packed and calls == []
+    assert lazy.group_rows == packed.group_rows and torch.equal(lazy.in_idx, packed.in_idx)
+    assert lazy.pairs_packed and calls == [1]
+
+
+@CUDA
+def test_a_network_on_the_implicit_gemm_never_packs_its_submanifold_pairs():
+    """fp16, channels multiples of 16: the k3 maps stay tables (no pair packing, no host sync)."""
+    coords = _random_voxels(3000, 24, seed=4).cuda()
+    x = SparseTensor(coords, torch.randn(len(coords), 16, device="cuda"))
+    layers = torch.nn.Sequential(SubMConv3d(16, 32), SubMConv3d(32, 16)).cuda()
+    with torch.autocast("cuda", dtype=torch.float16):
+        layers(x).feats.float().sum().backward()
+    kmap = next(iter(x.cache.maps.values()))
+    assert kmap.neighbors is not None and not kmap.pairs_packed
+    with use_conv_algorithm("pair-gemm"):
+        layers(x)
+    assert kmap.pairs_packed and sum(kmap.pair_counts) == int((kmap.neighbors >= 0).sum()) - len(coords)
+
+
 def test_transposed_map_has_no_table():
     coords, *_ = _case("sparse_batch2")
     kmap = build_submanifold_map(coords, 3)

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Callable, Sequence
 
 import torch
 from torch import Tensor
@@ -33,6 +33,7 @@ from .voxel import HashTable, hash_build, voxelize
 
 __all__ = [
     "KernelMap",
+    "PairLists",
     "SlotPolicy",
     "build_downsample_map",
     "build_submanifold_map",
@@ -61,8 +62,8 @@ def _kernel_map_neighbors_fake(table_keys, table_values, out_coords, kernel_size
 
 
 @dataclass(frozen=True, eq=False)
-class KernelMap:
-    """The (input row -> output row) pairs of one sparse convolution, per kernel offset.
+class PairLists:
+    """The pair lists of one kernel map, laid out for ``torch.ops.m3net.sparse_conv``.
 
     Attributes:
         in_idx, out_idx: int32 ``[Q]`` pair rows in padded slots (-1 = padding).
@@ -71,13 +72,7 @@ class KernelMap:
         slot_kernel: int64 ``[S]`` (on the device) weight index of each slot;
             ``slot_kernels`` is the same on the host.
         group_slots, group_rows: slots per group and rows per slot of each group.
-        num_in, num_out: rows of the input and output features.
-        kernel_volume: K, the first dimension of the weight.
-        identity_offset: weight index applied row to row (submanifold centre), or -1.
         pair_counts: pairs per kernel offset (``K`` entries; 0 for the identity offset).
-        neighbors: int32 ``[num_out, K]`` neighbour table of a submanifold map (centre
-            included; -1 = none), from which :func:`m3net.ops.sparse_conv.submanifold_conv`
-            computes the same convolution without the pair lists; None for other maps.
     """
 
     in_idx: Tensor
@@ -90,22 +85,70 @@ class KernelMap:
     slot_kernels: tuple[int, ...]
     group_slots: tuple[int, ...]
     group_rows: tuple[int, ...]
-    num_in: int
-    num_out: int
-    kernel_volume: int
-    identity_offset: int
     pair_counts: tuple[int, ...]
-    neighbors: Tensor | None = None
+
+    def transposed(self) -> "PairLists":
+        return dataclasses.replace(self, in_idx=self.out_idx, out_idx=self.in_idx, in_ptr=self.out_ptr,
+                                   in_pos=self.out_pos, out_ptr=self.in_ptr, out_pos=self.in_pos)
+
+
+def _pair_field(name: str) -> property:
+    return property(lambda self: getattr(self.pairs, name), doc=f"``pairs.{name}`` (see :class:`PairLists`).")
+
+
+class KernelMap:
+    """The (input row -> output row) pairs of one sparse convolution, per kernel offset.
+
+    Attributes:
+        num_in, num_out: rows of the input and output features.
+        kernel_volume: K, the first dimension of the weight.
+        identity_offset: weight index applied row to row (submanifold centre), or -1.
+        neighbors: int32 ``[num_out, K]`` neighbour table of a submanifold map (centre
+            included; -1 = none), from which :func:`m3net.ops.sparse_conv.submanifold_conv`
+            computes the same convolution without the pair lists; None for other maps.
+        pairs: the :class:`PairLists` (their fields are also attributes of the map: ``in_idx``,
+            ``group_rows``, ...). A map with a neighbour table may make them on first use: a
+            network whose layers all take the implicit GEMM never packs them (no host sync).
+    """
+
+    def __init__(self, num_in: int, num_out: int, kernel_volume: int, identity_offset: int,
+                 pairs: "PairLists | Callable[[], PairLists]", neighbors: Tensor | None = None) -> None:
+        self.num_in, self.num_out = int(num_in), int(num_out)
+        self.kernel_volume, self.identity_offset = int(kernel_volume), int(identity_offset)
+        self.neighbors = neighbors
+        self._pairs = pairs
+
+    @property
+    def pairs(self) -> PairLists:
+        if not isinstance(self._pairs, PairLists):
+            with torch.profiler.record_function("m3net::kernel_map"):
+                self._pairs = self._pairs()
+        return self._pairs
+
+    @property
+    def pairs_packed(self) -> bool:
+        """Whether the pair lists exist yet (see ``pairs``)."""
+        return isinstance(self._pairs, PairLists)
+
+    in_idx = _pair_field("in_idx")
+    out_idx = _pair_field("out_idx")
+    in_ptr = _pair_field("in_ptr")
+    in_pos = _pair_field("in_pos")
+    out_ptr = _pair_field("out_ptr")
+    out_pos = _pair_field("out_pos")
+    slot_kernel = _pair_field("slot_kernel")
+    slot_kernels = _pair_field("slot_kernels")
+    group_slots = _pair_field("group_slots")
+    group_rows = _pair_field("group_rows")
+    pair_counts = _pair_field("pair_counts")
 
     def transposed(self) -> "KernelMap":
         """The same pairs read backwards (output -> input): the transposed convolution's map.
 
         The neighbour table is dropped: read backwards it pairs each offset with the mirrored weight.
         """
-        return dataclasses.replace(
-            self, in_idx=self.out_idx, out_idx=self.in_idx, in_ptr=self.out_ptr, in_pos=self.out_pos,
-            out_ptr=self.in_ptr, out_pos=self.in_pos, num_in=self.num_out, num_out=self.num_in, neighbors=None,
-        )
+        return KernelMap(self.num_out, self.num_in, self.kernel_volume, self.identity_offset,
+                         self.pairs.transposed())
 
     @property
     def num_pairs(self) -> int:
@@ -128,6 +171,12 @@ class KernelMap:
                 yield k, self.in_idx[row : row + n].long(), self.out_idx[row : row + n].long()
                 row += rows
                 slot += 1
+
+    def __repr__(self) -> str:
+        packed = "packed" if self.pairs_packed else "not packed yet"
+        table = ", neighbour table" if self.neighbors is not None else ""
+        return (f"KernelMap(num_in={self.num_in}, num_out={self.num_out}, kernel_volume={self.kernel_volume}, "
+                f"identity_offset={self.identity_offset}, pairs {packed}{table})")
 
 
 @dataclass(frozen=True)
@@ -219,7 +268,7 @@ def pack_pairs(
         out_idx[position] = out_rows.to(torch.int32)
     in_ptr, in_pos = _csr(in_rows, position, num_in)
     out_ptr, out_pos = _csr(out_rows, position, num_out)
-    return KernelMap(
+    pairs = PairLists(
         in_idx=in_idx,
         out_idx=out_idx,
         in_ptr=in_ptr,
@@ -230,12 +279,9 @@ def pack_pairs(
         slot_kernels=tuple(slot_kernels),
         group_slots=tuple(group_slots),
         group_rows=tuple(group_rows),
-        num_in=num_in,
-        num_out=num_out,
-        kernel_volume=volume,
-        identity_offset=identity_offset,
         pair_counts=tuple(int(c) for c in counts),
     )
+    return KernelMap(num_in, num_out, volume, identity_offset, pairs)
 
 
 def _csr(target_rows: Tensor, position: Tensor, num_rows: int) -> tuple[Tensor, Tensor]:
@@ -278,10 +324,15 @@ def build_submanifold_map(
     with torch.profiler.record_function("m3net::kernel_map"):
         table = table if table is not None else hash_build(coords)
         nbr = kernel_map_neighbors(table, coords, kernel_size, dilation)
-        centre = kernel_size**3 // 2
+    centre = kernel_size**3 // 2
+
+    def pack() -> PairLists:
         kernel_index, in_rows, out_rows, counts = pairs_from_neighbors(nbr, exclude=centre)
-        kmap = pack_pairs(kernel_index, in_rows, out_rows, counts, num, num, identity_offset=centre)
-        return dataclasses.replace(kmap, neighbors=nbr)
+        return pack_pairs(kernel_index, in_rows, out_rows, counts, num, num, identity_offset=centre).pairs
+
+    # On CUDA the pairs wait for a layer that needs them (the implicit GEMM reads the table); the
+    # CPU's layers all take the pair GEMM, so its maps pack them now.
+    return KernelMap(num, num, kernel_size**3, centre, pack if coords.is_cuda else pack(), neighbors=nbr)
 
 
 def downsample_offsets(coords: Tensor, coarse_of_row: Tensor, stride: int) -> Tensor:

@@ -26,7 +26,6 @@ bf16, both channel counts multiples of 16) and the pair GEMM elsewhere;
 from __future__ import annotations
 
 from contextlib import contextmanager
-from contextvars import ContextVar
 from typing import Iterator
 
 import torch
@@ -37,28 +36,31 @@ from .kernel_map import KernelMap
 __all__ = ["CONV_ALGORITHMS", "sparse_conv", "submanifold_conv", "use_conv_algorithm"]
 
 CONV_ALGORITHMS = ("auto", "pair-gemm", "implicit-gemm")
-_ALGORITHM: ContextVar[str] = ContextVar("m3net_conv_algorithm", default="auto")
+# A plain module global, as torch.backends' flags are: torch.compile traces a global read (and
+# guards on its value), not a ContextVar.
+_algorithm = "auto"
 
 
 @contextmanager
 def use_conv_algorithm(name: str) -> Iterator[None]:
     """Compute submanifold convolutions inside the block with algorithm ``name`` (see the module
-    docstring); strided and transposed convolutions always use the pair GEMM."""
+    docstring); strided and transposed convolutions always use the pair GEMM. Process-wide, like
+    ``torch.backends`` flags."""
+    global _algorithm
     if name not in CONV_ALGORITHMS:
         raise ValueError(f"unknown sparse-convolution algorithm {name!r}; choose from {list(CONV_ALGORITHMS)}")
-    token = _ALGORITHM.set(name)
+    previous, _algorithm = _algorithm, name
     try:
         yield
     finally:
-        _ALGORITHM.reset(token)
+        _algorithm = previous
 
 
 def _use_implicit_gemm(feats: Tensor, weight: Tensor, dtype: torch.dtype, kernel_map: KernelMap) -> bool:
     if kernel_map.neighbors is None:
         return False
-    algorithm = _ALGORITHM.get()
-    if algorithm != "auto":
-        return algorithm == "implicit-gemm"
+    if _algorithm != "auto":
+        return _algorithm == "implicit-gemm"
     return (feats.device.type == "cuda" and dtype in (torch.float16, torch.bfloat16)
             and weight.shape[1] % 16 == 0 and weight.shape[2] % 16 == 0)
 

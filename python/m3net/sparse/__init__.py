@@ -2,6 +2,7 @@
 from .backend import BACKENDS, ConvBackend, current_backend, use_backend
 from .conv import SparseConv3d, SparseInverseConv3d, SubMConv3d
 from ..ops.kernel_map import KernelMap, build_downsample_map, build_submanifold_map
+from ..ops.sparse_conv import use_conv_algorithm
 from .modules import SparseBatchNorm, SparseReLU, sparse_cat
 from .tensor import DomainRouting, KernelMapCache, KernelMapKey, SparseTensor
 
@@ -23,4 +24,5 @@ __all__ = [
     "current_backend",
     "sparse_cat",
     "use_backend",
+    "use_conv_algorithm",
 ]

@@ -157,10 +157,10 @@ def test_pairs_are_packed_once_on_first_use():
 
 @CUDA
 def test_a_network_on_the_implicit_gemm_never_packs_its_submanifold_pairs():
-    """fp16, channels multiples of 16: the k3 maps stay tables (no pair packing, no host sync)."""
+    """fp16 autocast: the k3 maps stay tables (no pair packing, no host sync), the 4-channel input too."""
     coords = _random_voxels(3000, 24, seed=4).cuda()
-    x = SparseTensor(coords, torch.randn(len(coords), 16, device="cuda"))
-    layers = torch.nn.Sequential(SubMConv3d(16, 32), SubMConv3d(32, 16)).cuda()
+    x = SparseTensor(coords, torch.randn(len(coords), 4, device="cuda"))
+    layers = torch.nn.Sequential(SubMConv3d(4, 32), SubMConv3d(32, 16)).cuda()
     with torch.autocast("cuda", dtype=torch.float16):
         layers(x).feats.float().sum().backward()
     kmap = next(iter(x.cache.maps.values()))
@@ -178,8 +178,10 @@ def test_transposed_map_has_no_table():
 
 # ---- the CUDA tensor-core kernels ----------------------------------------------------------
 
-# (in, out) channels: every tile side (16/32/64 per side, BK 16 or 32), several column tiles.
-TENSOR_CORE_SHAPES = [(16, 16), (32, 32), (64, 64), (16, 64), (64, 16), (48, 96), (128, 32), (96, 256)]
+# (in, out) channels: every tile side (16/32/64 per side, BK 16 or 32), several column tiles, and
+# counts that are zero-padded to multiples of 16 (a 4-channel stem, odd widths).
+TENSOR_CORE_SHAPES = [(16, 16), (32, 32), (64, 64), (16, 64), (64, 16), (48, 96), (128, 32), (96, 256),
+                      (4, 32), (5, 20), (33, 7)]
 
 
 def _random_voxels(n: int, extent: int, seed: int) -> torch.Tensor:
@@ -254,8 +256,9 @@ def test_tensor_cores_keep_a_nonfinite_gradient_of_a_row_out_of_other_rows():
 
 @CUDA
 def test_minkunet_auto_matches_pair_gemm_under_autocast():
-    """The model path: every k3 submanifold layer of a MinkUNet takes the tensor-core kernels under
-    fp16 autocast; outputs and gradients stay within fp16 noise of the pair GEMM."""
+    """The model path: every submanifold layer of a MinkUNet (the 4-channel k5 stem too) takes the
+    tensor-core kernels under fp16 autocast; outputs and gradients stay within fp16 noise of the
+    pair GEMM."""
     from m3net.models.minkunet import MinkUNet
 
     torch.manual_seed(0)

@@ -1,5 +1,5 @@
 // CUDA leaf kernels of submanifold_conv (see sparse_conv.h): tensor-core implicit GEMMs over the
-// neighbour table, for fp16/bf16 features with channel counts that are multiples of 16.
+// neighbour table, for fp16/bf16 features (channel counts zero-padded to multiples of 16).
 //
 // conv:        out[o] = sum_k src[nbr[o, k]] @ w[k]. A block owns 64 output rows x BN output
 //              channels and keeps them in fp32 accumulator fragments for the whole sum: for each
@@ -10,7 +10,7 @@
 // weight_grad: grad_w[k] = sum_o src[nbr[o, k]]^T grad[o]. A block owns one (k, TM x TN) tile of
 //              the weight over one range of output rows; the ranges' fp32 partial tiles are
 //              summed afterwards (no atomics: deterministic).
-// Other dtypes and channel counts use the chunked gather + GEMM leaf (submanifold_conv.cpp).
+// fp32/fp64 use the chunked gather + GEMM leaf (submanifold_conv.cpp).
 #include <ATen/ATen.h>
 #include <c10/cuda/CUDAFunctions.h>
 #include <c10/cuda/CUDAGuard.h>
@@ -303,17 +303,24 @@ DeviceInfo current_device_info() {
 
 bool aligned16(const at::Tensor& t) { return reinterpret_cast<uintptr_t>(t.const_data_ptr()) % 16 == 0; }
 
-// Whether the tensor-core kernels take these operands: fp16 (sm_70+) or bf16 (sm_80+), both
-// channel counts multiples of 16, 16-byte aligned rows.
-bool tensor_cores_apply(const at::Tensor& src, int64_t a, int64_t b, std::initializer_list<const at::Tensor*> operands) {
+// Whether the tensor-core kernels take this dtype on this device: fp16 (sm_70+), bf16 (sm_80+).
+bool tensor_cores_apply(const at::Tensor& src) {
   const auto dt = src.scalar_type();
   if (dt != at::kHalf && dt != at::kBFloat16) return false;
-  if (a % 16 != 0 || b % 16 != 0) return false;
-  for (const at::Tensor* t : operands) {
-    if (!aligned16(*t)) return false;
-  }
   const int major = current_device_info().major;
   return dt == at::kHalf ? major >= 7 : major >= 8;
+}
+
+int64_t round_up16(int64_t n) { return (n + 15) / 16 * 16; }
+
+// `t` with its last dimension zero-padded to `last` and (3-D) its middle one to `middle`, as a
+// 16-byte-aligned contiguous tensor: the tensor cores then see channel counts that are multiples
+// of 16 (a stem's 4 input channels become 16 of which 12 are zero: more arithmetic, no pairs).
+at::Tensor padded_operand(const at::Tensor& t, int64_t last, int64_t middle = -1) {
+  const int64_t pad_last = last - t.size(-1);
+  const int64_t pad_middle = middle < 0 ? 0 : middle - t.size(-2);
+  if (pad_last == 0 && pad_middle == 0) return aligned16(t) ? t : t.clone();
+  return at::constant_pad_nd(t, {0, pad_last, 0, pad_middle});
 }
 
 template <typename scalar_t, int BN, int BK>
@@ -336,25 +343,28 @@ void launch_conv_bk(const at::Tensor& src, const at::Tensor& w, const at::Tensor
 
 at::Tensor neighbor_conv_cuda(const at::Tensor& src, const at::Tensor& w, const at::Tensor& nbr, ConvOp op) {
   const c10::cuda::CUDAGuard device_guard(src.device());
-  const int64_t a = src.size(1), b = w.size(2);
-  if (!tensor_cores_apply(src, a, b, {&src, &w})) return neighbor_conv_by_chunks(src, w, nbr, op, cuda_row_kernels());
-  TORCH_CHECK(b / 16 <= 65535, conv_op_name(op), ": too many output channels for one grid (", b, ")");
+  if (!tensor_cores_apply(src) || w.size(2) > 16 * 65535) {
+    return neighbor_conv_by_chunks(src, w, nbr, op, cuda_row_kernels());
+  }
+  const int64_t a = round_up16(src.size(1)), b = round_up16(w.size(2));
+  const auto src_p = padded_operand(src, a);
+  const auto w_p = padded_operand(w, b, a);
   auto out = at::empty({nbr.size(0), b}, src.options());
   AT_DISPATCH_SWITCH(src.scalar_type(), "submanifold_conv_cuda",
                      AT_DISPATCH_CASE(at::kHalf, [&] {
                        switch (tile_side(b)) {
-                         case 64: launch_conv_bk<scalar_t, 64>(src, w, nbr, out, op); break;
-                         case 32: launch_conv_bk<scalar_t, 32>(src, w, nbr, out, op); break;
-                         default: launch_conv_bk<scalar_t, 16>(src, w, nbr, out, op); break;
+                         case 64: launch_conv_bk<scalar_t, 64>(src_p, w_p, nbr, out, op); break;
+                         case 32: launch_conv_bk<scalar_t, 32>(src_p, w_p, nbr, out, op); break;
+                         default: launch_conv_bk<scalar_t, 16>(src_p, w_p, nbr, out, op); break;
                        }
                      }) AT_DISPATCH_CASE(at::kBFloat16, [&] {
                        switch (tile_side(b)) {
-                         case 64: launch_conv_bk<scalar_t, 64>(src, w, nbr, out, op); break;
-                         case 32: launch_conv_bk<scalar_t, 32>(src, w, nbr, out, op); break;
-                         default: launch_conv_bk<scalar_t, 16>(src, w, nbr, out, op); break;
+                         case 64: launch_conv_bk<scalar_t, 64>(src_p, w_p, nbr, out, op); break;
+                         case 32: launch_conv_bk<scalar_t, 32>(src_p, w_p, nbr, out, op); break;
+                         default: launch_conv_bk<scalar_t, 16>(src_p, w_p, nbr, out, op); break;
                        }
                      }));
-  return out;
+  return b == w.size(2) ? out : out.narrow(1, 0, w.size(2)).contiguous();
 }
 
 template <typename scalar_t, int TM, int TN>
@@ -396,12 +406,16 @@ at::Tensor launch_weight_grad_tiles(const at::Tensor& src, const at::Tensor& gra
 
 at::Tensor neighbor_weight_grad_cuda(const at::Tensor& src, const at::Tensor& grad, const at::Tensor& nbr, ConvOp op) {
   const c10::cuda::CUDAGuard device_guard(src.device());
-  const int64_t a = src.size(1), b = grad.size(1);
-  if (!tensor_cores_apply(src, a, b, {&src, &grad}) || nbr.size(1) > 65535 || (a / 16) * (b / 16) > 65535) {
+  const int64_t a = round_up16(src.size(1)), b = round_up16(grad.size(1));
+  if (!tensor_cores_apply(src) || nbr.size(1) > 65535 || (a / 16) * (b / 16) > 65535) {
     return neighbor_weight_grad_by_chunks(src, grad, nbr, op, cuda_row_kernels());
   }
-  if (src.scalar_type() == at::kHalf) return launch_weight_grad_tiles<at::Half>(src, grad, nbr, op);
-  return launch_weight_grad_tiles<at::BFloat16>(src, grad, nbr, op);
+  const auto src_p = padded_operand(src, a);
+  const auto grad_p = padded_operand(grad, b);
+  auto grad_w = src.scalar_type() == at::kHalf ? launch_weight_grad_tiles<at::Half>(src_p, grad_p, nbr, op)
+                                               : launch_weight_grad_tiles<at::BFloat16>(src_p, grad_p, nbr, op);
+  if (a == src.size(1) && b == grad.size(1)) return grad_w;
+  return grad_w.narrow(1, 0, src.size(1)).narrow(2, 0, grad.size(1)).contiguous();
 }
 
 const NeighborKernels kCudaNeighborKernels{&neighbor_conv_cuda, &neighbor_weight_grad_cuda};

@@ -18,9 +18,10 @@ Two algorithms compute a submanifold convolution (a map with a neighbour table):
   rows (``torch.ops.m3net.sparse_conv``); the only one for strided and transposed maps;
 - ``implicit-gemm``: each output tile gathers its neighbours' rows while it is computed, straight
   from the neighbour table (``torch.ops.m3net.submanifold_conv``): no pair temporaries, one kernel
-  per pass, always deterministic; tensor cores for fp16/bf16 with channels a multiple of 16.
+  per pass, always deterministic; tensor cores for fp16/bf16 (channel counts zero-padded to
+  multiples of 16).
 ``auto`` (the default) takes the implicit GEMM where its tensor-core kernels apply (CUDA, fp16 or
-bf16, both channel counts multiples of 16) and the pair GEMM elsewhere;
+bf16) and the pair GEMM elsewhere;
 :func:`use_conv_algorithm` forces one for a block of code (benchmarks, tests).
 """
 from __future__ import annotations
@@ -61,8 +62,7 @@ def _use_implicit_gemm(feats: Tensor, weight: Tensor, dtype: torch.dtype, kernel
         return False
     if _algorithm != "auto":
         return _algorithm == "implicit-gemm"
-    return (feats.device.type == "cuda" and dtype in (torch.float16, torch.bfloat16)
-            and weight.shape[1] % 16 == 0 and weight.shape[2] % 16 == 0)
+    return feats.device.type == "cuda" and dtype in (torch.float16, torch.bfloat16)
 
 
 def _compute_dtype(feats: Tensor, weight: Tensor) -> torch.dtype:

@@ -205,7 +205,8 @@ def make_steps(engine: str, model: nn.Module, head: nn.Module, data, batch_size:
     coords, feats, labels = data
     autocast = (lambda: torch.autocast("cuda", dtype=torch.float16)) if amp else nullcontext
     backend = {"reference": lambda: use_backend("reference"),
-               "m3net_pairs": lambda: use_conv_algorithm("pair-gemm")}.get(engine, nullcontext)
+               "m3net_pairs": lambda: use_conv_algorithm("pair-gemm"),
+               "m3net_implicit": lambda: use_conv_algorithm("implicit-gemm")}.get(engine, nullcontext)
 
     if engine == "spconv":
         def make_input():
@@ -238,7 +239,8 @@ def make_steps(engine: str, model: nn.Module, head: nn.Module, data, batch_size:
 
 
 def build_model(engine: str, device: str, preset: str) -> nn.Module:
-    """engine: m3net (default algorithms), m3net_pairs (pair GEMM for every layer), m3net_atomic
+    """engine: m3net (default algorithms), m3net_pairs / m3net_implicit (the pair / implicit GEMM for
+    every submanifold layer), m3net_atomic
     (float-atomic scatter), spconv, reference."""
     cfg = MINKUNET_PRESETS[preset]
     if engine == "spconv":
@@ -330,9 +332,10 @@ def cross_check(device: str, data, batch_size: int, preset: str) -> dict:
     theirs = build_model("spconv", device, preset).eval()
     copy_weights_to_spconv(ours, theirs)
     with torch.inference_mode(), torch.autocast("cuda", dtype=torch.float16):
-        amp_auto = ours(SparseTensor(coords, feats, batch_size=batch_size)).feats.float()
         with use_conv_algorithm("pair-gemm"):
             amp_pairs = ours(SparseTensor(coords, feats, batch_size=batch_size)).feats.float()
+        with use_conv_algorithm("implicit-gemm"):
+            amp_implicit = ours(SparseTensor(coords, feats, batch_size=batch_size)).feats.float()
     with torch.inference_mode():
         a = ours(SparseTensor(coords, feats, batch_size=batch_size)).feats.float()
         b = theirs(spconv_input(coords, feats, batch_size)).features.float()
@@ -343,7 +346,7 @@ def cross_check(device: str, data, batch_size: int, preset: str) -> dict:
     return {
         "m3net_vs_spconv_max_rel": float((a - b).abs().max() / scale),
         "m3net_vs_reference_max_rel": float((a - m3_ref).abs().max() / a.abs().max().clamp(min=1e-12)),
-        "amp_implicit_vs_pairs_max_rel": float((amp_auto - amp_pairs).abs().max() / amp_pairs.abs().max().clamp(min=1e-12)),
+        "amp_implicit_vs_pairs_max_rel": float((amp_implicit - amp_pairs).abs().max() / amp_pairs.abs().max().clamp(min=1e-12)),
     }
 
 
@@ -368,12 +371,12 @@ def summary_table(rows: list[dict]) -> str:
         return f"{r['peak_mem_mib']:.0f}" if r and "peak_mem_mib" in r else "-"
 
     lines = ["", "mode       batch precision  | m3net ms  spconv ms  reference ms | m3net/spconv | peak MiB m3net/spconv/ref"
-             " | m3net_atomic ms | m3net_pairs ms", "-" * 150]
+             " | m3net_atomic ms | m3net_implicit ms", "-" * 150]
     for mode in ("inference", "train"):
         for batch in (1, 4):
             for precision in ("fp32", "amp_fp16"):
                 m, s, r, a, p = (find(e, "cuda", batch, precision, mode)
-                                 for e in ("m3net", "spconv", "reference", "m3net_atomic", "m3net_pairs"))
+                                 for e in ("m3net", "spconv", "reference", "m3net_atomic", "m3net_implicit"))
                 if m is None and s is None and r is None:
                     continue
                 ratio = "-"
@@ -409,7 +412,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--warmup", type=int, default=5, help="warm-up iterations per GPU configuration")
     parser.add_argument("--cpu-iters", type=int, default=2, help="timed iterations on the CPU (0: skip the CPU)")
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 4])
-    parser.add_argument("--engines", nargs="+", default=["m3net", "m3net_pairs", "m3net_atomic", "spconv", "reference"])
+    parser.add_argument("--engines", nargs="+", default=["m3net", "m3net_implicit", "m3net_atomic", "spconv", "reference"])
     parser.add_argument("--preset", default="spunet", choices=sorted(MINKUNET_PRESETS))
     parser.add_argument("--verbose", action="store_true")
     args = parser.parse_args(argv)

@@ -157,11 +157,12 @@ def test_pairs_are_packed_once_on_first_use():
 
 @CUDA
 def test_a_network_on_the_implicit_gemm_never_packs_its_submanifold_pairs():
-    """fp16 autocast: the k3 maps stay tables (no pair packing, no host sync), the 4-channel input too."""
+    """fp16 autocast on the implicit GEMM: the k3 map stays a table (no pair packing, no host sync),
+    with the 4-channel input too."""
     coords = _random_voxels(3000, 24, seed=4).cuda()
     x = SparseTensor(coords, torch.randn(len(coords), 4, device="cuda"))
     layers = torch.nn.Sequential(SubMConv3d(4, 32), SubMConv3d(32, 16)).cuda()
-    with torch.autocast("cuda", dtype=torch.float16):
+    with use_conv_algorithm("implicit-gemm"), torch.autocast("cuda", dtype=torch.float16):
         layers(x).feats.float().sum().backward()
     kmap = next(iter(x.cache.maps.values()))
     assert kmap.neighbors is not None and not kmap.pairs_packed
@@ -255,7 +256,7 @@ def test_tensor_cores_keep_a_nonfinite_gradient_of_a_row_out_of_other_rows():
 
 
 @CUDA
-def test_minkunet_auto_matches_pair_gemm_under_autocast():
+def test_minkunet_implicit_gemm_matches_pair_gemm_under_autocast():
     """The model path: every submanifold layer of a MinkUNet (the 4-channel k5 stem too) takes the
     tensor-core kernels under fp16 autocast; outputs and gradients stay within fp16 noise of the
     pair GEMM."""
@@ -266,13 +267,13 @@ def test_minkunet_auto_matches_pair_gemm_under_autocast():
     feats = torch.randn(len(coords), 4, device="cuda")
     model = MinkUNet(in_channels=4, channels=(32, 32, 64, 64, 64, 32, 32, 32), layers=(1,) * 8, base_channels=16).cuda()
     results = []
-    for algorithm in ("pair-gemm", "auto"):
+    for algorithm in ("pair-gemm", "implicit-gemm"):
         model.zero_grad()
         with use_conv_algorithm(algorithm), torch.autocast("cuda", dtype=torch.float16):
             out = model(SparseTensor(coords, feats)).feats.float()
         out.square().mean().backward()
         grads = torch.cat([p.grad.flatten() for p in model.parameters() if p.grad is not None])
         results.append((out.detach(), grads))
-    (out_pairs, grad_pairs), (out_auto, grad_auto) = results
-    assert (out_auto - out_pairs).abs().max() <= 2e-2 * out_pairs.abs().max()
-    assert (grad_auto - grad_pairs).norm() <= 2e-2 * grad_pairs.norm()
+    (out_pairs, grad_pairs), (out_implicit, grad_implicit) = results
+    assert (out_implicit - out_pairs).abs().max() <= 2e-2 * out_pairs.abs().max()
+    assert (grad_implicit - grad_pairs).norm() <= 2e-2 * grad_pairs.norm()

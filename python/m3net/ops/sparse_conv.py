@@ -20,9 +20,9 @@ Two algorithms compute a submanifold convolution (a map with a neighbour table):
   from the neighbour table (``torch.ops.m3net.submanifold_conv``): no pair temporaries, one kernel
   per pass, always deterministic; tensor cores for fp16/bf16 (channel counts zero-padded to
   multiples of 16).
-``auto`` (the default) takes the implicit GEMM where its tensor-core kernels apply (CUDA, fp16 or
-bf16) and the pair GEMM elsewhere;
-:func:`use_conv_algorithm` forces one for a block of code (benchmarks, tests).
+``auto`` (the default) is the pair GEMM: the implicit GEMM's tensor-core kernels are opt-in until
+they have passed ``tests/test_submanifold_conv.py`` on a GPU (see README, "What is not done yet").
+:func:`use_conv_algorithm` picks one for a block of code.
 """
 from __future__ import annotations
 
@@ -60,9 +60,8 @@ def use_conv_algorithm(name: str) -> Iterator[None]:
 def _use_implicit_gemm(feats: Tensor, weight: Tensor, dtype: torch.dtype, kernel_map: KernelMap) -> bool:
     if kernel_map.neighbors is None:
         return False
-    if _algorithm != "auto":
-        return _algorithm == "implicit-gemm"
-    return feats.device.type == "cuda" and dtype in (torch.float16, torch.bfloat16)
+    # auto: the pair GEMM, the only algorithm whose CUDA kernels have been checked on a card so far.
+    return _algorithm == "implicit-gemm"
 
 
 def _compute_dtype(feats: Tensor, weight: Tensor) -> torch.dtype:

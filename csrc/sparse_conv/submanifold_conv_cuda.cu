@@ -69,6 +69,57 @@ struct alignas(16) Word {
 __device__ __forceinline__ uint4 load_word(const void* p) { return *reinterpret_cast<const uint4*>(p); }
 __device__ __forceinline__ void store_word(void* p, uint4 v) { *reinterpret_cast<uint4*>(p) = v; }
 
+// The 16-byte word at `offset` of row `i` of a row-major [rows, channels] tensor, zeros for i == -1.
+template <typename scalar_t>
+__device__ __forceinline__ uint4 gather_word(const scalar_t* src, int32_t i, int64_t channels, int64_t offset) {
+  return i >= 0 ? load_word(src + static_cast<int64_t>(i) * channels + offset) : make_uint4(0, 0, 0, 0);
+}
+
+template <int M, int N>
+__device__ __forceinline__ void zero_accumulators(wmma::fragment<wmma::accumulator, 16, 16, 16, float> (&acc)[M][N]) {
+#pragma unroll
+  for (int i = 0; i < M; ++i)
+#pragma unroll
+    for (int j = 0; j < N; ++j) wmma::fill_fragment(acc[i][j], 0.0f);
+}
+
+// acc[i][j] += A_i B_j for one 16-deep step of a warp: fragment A_i starts at a + i * a_step
+// (layout LayoutA, leading dimension lda), B_j at b + 16 j (row-major, ldb).
+template <typename LayoutA, typename T, int M, int N>
+__device__ __forceinline__ void mma_step(wmma::fragment<wmma::accumulator, 16, 16, 16, float> (&acc)[M][N],
+                                         const T* a, int a_step, int lda, const T* b, int ldb) {
+  wmma::fragment<wmma::matrix_a, 16, 16, 16, T, LayoutA> fa[M];
+  wmma::fragment<wmma::matrix_b, 16, 16, 16, T, wmma::row_major> fb[N];
+#pragma unroll
+  for (int i = 0; i < M; ++i) wmma::load_matrix_sync(fa[i], a + i * a_step, lda);
+#pragma unroll
+  for (int j = 0; j < N; ++j) wmma::load_matrix_sync(fb[j], b + j * 16, ldb);
+#pragma unroll
+  for (int i = 0; i < M; ++i)
+#pragma unroll
+    for (int j = 0; j < N; ++j) wmma::mma_sync(acc[i][j], fa[i], fb[j], acc[i][j]);
+}
+
+// neighbor[t] = nbr[first + t, k] for the tile's kRows rows (-1 from `end` on), each value checked;
+// returns, to every thread of the block, whether any of them has a neighbour (a block barrier).
+template <int kRows, int kThreads>
+__device__ __forceinline__ bool load_neighbor_column(const int32_t* __restrict__ nbr, int64_t first, int64_t end,
+                                                     int64_t volume, int64_t k, int64_t rows, int32_t* neighbor,
+                                                     ConvOp op) {
+  bool any = false;
+  for (int t = threadIdx.x; t < kRows; t += kThreads) {
+    const int64_t o = first + t;
+    int32_t i = -1;
+    if (o < end) {
+      i = nbr[o * volume + k];
+      M3NET_NBR_DEVICE_CHECK(op, i >= -1 && i < rows);
+    }
+    neighbor[t] = i;
+    any |= i >= 0;
+  }
+  return __syncthreads_or(any);
+}
+
 // 4 warps over a 64 x BN tile: 2 x 2 warps of 32 x BN/2 (BN >= 32), or 4 x 1 of 16 x 16 (BN == 16).
 template <int BN>
 struct ConvTiling {
@@ -109,30 +160,15 @@ __global__ void __launch_bounds__(128)
 #endif
   {
     wmma::fragment<wmma::accumulator, 16, 16, 16, float> acc[Tiling::kFragsM][Tiling::kFragsN];
-#pragma unroll
-    for (int i = 0; i < Tiling::kFragsM; ++i)
-#pragma unroll
-      for (int j = 0; j < Tiling::kFragsN; ++j) wmma::fill_fragment(acc[i][j], 0.0f);
+    zero_accumulators(acc);
 
     for (int64_t k = 0; k < volume; ++k) {
-      bool any = false;
-      for (int t = tid; t < kConvRows; t += Tiling::kThreads) {
-        const int64_t o = row0 + t;
-        int32_t i = -1;
-        if (o < rows) {
-          i = nbr[o * volume + k];
-          M3NET_NBR_DEVICE_CHECK(op, i >= -1 && i < rows);
-        }
-        neighbor[t] = i;
-        any |= i >= 0;
-      }
-      if (!__syncthreads_or(any)) continue;  // no row of this tile has offset k: skip its GEMM
+      // No row of this tile has offset k: skip its GEMM.
+      if (!load_neighbor_column<kConvRows, Tiling::kThreads>(nbr, row0, rows, volume, k, rows, neighbor, op)) continue;
       for (int64_t c0 = 0; c0 < in_channels; c0 += BK) {
         for (int v = tid; v < kConvRows * (BK / kVec); v += Tiling::kThreads) {
           const int r = v / (BK / kVec), c = (v % (BK / kVec)) * kVec;
-          const int32_t i = neighbor[r];
-          store_word(a_tile + r * kLdA + c,
-                     i >= 0 ? load_word(src + static_cast<int64_t>(i) * in_channels + c0 + c) : make_uint4(0, 0, 0, 0));
+          store_word(a_tile + r * kLdA + c, gather_word(src, neighbor[r], in_channels, c0 + c));
         }
         for (int v = tid; v < BK * (BN / kVec); v += Tiling::kThreads) {
           const int r = v / (BN / kVec), c = (v % (BN / kVec)) * kVec;
@@ -141,18 +177,8 @@ __global__ void __launch_bounds__(128)
         __syncthreads();
 #pragma unroll
         for (int kk = 0; kk < BK; kk += 16) {
-          wmma::fragment<wmma::matrix_a, 16, 16, 16, T, wmma::row_major> a[Tiling::kFragsM];
-          wmma::fragment<wmma::matrix_b, 16, 16, 16, T, wmma::row_major> b[Tiling::kFragsN];
-#pragma unroll
-          for (int i = 0; i < Tiling::kFragsM; ++i)
-            wmma::load_matrix_sync(a[i], a_tile + (warp_m * Tiling::kWarpRows + i * 16) * kLdA + kk, kLdA);
-#pragma unroll
-          for (int j = 0; j < Tiling::kFragsN; ++j)
-            wmma::load_matrix_sync(b[j], b_tile + kk * kLdB + warp_n * Tiling::kWarpCols + j * 16, kLdB);
-#pragma unroll
-          for (int i = 0; i < Tiling::kFragsM; ++i)
-#pragma unroll
-            for (int j = 0; j < Tiling::kFragsN; ++j) wmma::mma_sync(acc[i][j], a[i], b[j], acc[i][j]);
+          mma_step<wmma::row_major>(acc, a_tile + warp_m * Tiling::kWarpRows * kLdA + kk, 16 * kLdA, kLdA,
+                                    b_tile + kk * kLdB + warp_n * Tiling::kWarpCols, kLdB);
         }
         __syncthreads();
       }
@@ -219,29 +245,13 @@ __global__ void __launch_bounds__(128)
 #endif
   {
     wmma::fragment<wmma::accumulator, 16, 16, 16, float> acc[Tiling::kFragsM][Tiling::kFragsN];
-#pragma unroll
-    for (int i = 0; i < Tiling::kFragsM; ++i)
-#pragma unroll
-      for (int j = 0; j < Tiling::kFragsN; ++j) wmma::fill_fragment(acc[i][j], 0.0f);
+    zero_accumulators(acc);
 
     for (int64_t o0 = begin; o0 < end; o0 += kGradRows) {
-      bool any = false;
-      for (int t = tid; t < kGradRows; t += Tiling::kThreads) {
-        const int64_t o = o0 + t;
-        int32_t i = -1;
-        if (o < end) {
-          i = nbr[o * volume + k];
-          M3NET_NBR_DEVICE_CHECK(op, i >= -1 && i < rows);
-        }
-        neighbor[t] = i;
-        any |= i >= 0;
-      }
-      if (!__syncthreads_or(any)) continue;
+      if (!load_neighbor_column<kGradRows, Tiling::kThreads>(nbr, o0, end, volume, k, rows, neighbor, op)) continue;
       for (int v = tid; v < kGradRows * (TM / kVec); v += Tiling::kThreads) {
         const int r = v / (TM / kVec), c = (v % (TM / kVec)) * kVec;
-        const int32_t i = neighbor[r];
-        store_word(a_tile + r * kLdA + c,
-                   i >= 0 ? load_word(src + static_cast<int64_t>(i) * in_channels + m0 + c) : make_uint4(0, 0, 0, 0));
+        store_word(a_tile + r * kLdA + c, gather_word(src, neighbor[r], in_channels, m0 + c));
       }
       // Rows without a neighbour contribute nothing; zeroing their gradient too keeps an inf or
       // NaN there out of the sum, as the pair lists (which omit such rows) do.
@@ -254,18 +264,8 @@ __global__ void __launch_bounds__(128)
 #pragma unroll
       for (int kk = 0; kk < kGradRows; kk += 16) {
         // A^T (channels x rows) is the row-major [rows, channels] tile read column-major.
-        wmma::fragment<wmma::matrix_a, 16, 16, 16, T, wmma::col_major> a[Tiling::kFragsM];
-        wmma::fragment<wmma::matrix_b, 16, 16, 16, T, wmma::row_major> b[Tiling::kFragsN];
-#pragma unroll
-        for (int i = 0; i < Tiling::kFragsM; ++i)
-          wmma::load_matrix_sync(a[i], a_tile + kk * kLdA + warp_m * Tiling::kWarpRows + i * 16, kLdA);
-#pragma unroll
-        for (int j = 0; j < Tiling::kFragsN; ++j)
-          wmma::load_matrix_sync(b[j], b_tile + kk * kLdB + warp_n * Tiling::kWarpCols + j * 16, kLdB);
-#pragma unroll
-        for (int i = 0; i < Tiling::kFragsM; ++i)
-#pragma unroll
-          for (int j = 0; j < Tiling::kFragsN; ++j) wmma::mma_sync(acc[i][j], a[i], b[j], acc[i][j]);
+        mma_step<wmma::col_major>(acc, a_tile + kk * kLdA + warp_m * Tiling::kWarpRows, 16, kLdA,
+                                  b_tile + kk * kLdB + warp_n * Tiling::kWarpCols, kLdB);
       }
       __syncthreads();
     }

@@ -321,9 +321,9 @@ struct PairLists {
 // Everything sparse_conv and its backward read: shapes, dtypes, devices; the pair-list values are
 // checked by the CPU kernels as they read them (a separate pass would cost as much as the
 // kernel), here only in CUDA debug mode.
-inline void check_sparse_conv_inputs(const at::Tensor& feats, const at::Tensor& weight, const PairLists& pairs,
-                                     const SlotLayout& layout, int64_t num_out, int64_t identity_offset,
-                                     const char* op) {
+// The two operands of every sparse convolution: feats [N, Cin] floating, weight [K, Cin, Cout] of
+// the same dtype, on one device.
+inline void check_conv_operands(const at::Tensor& feats, const at::Tensor& weight, const char* op) {
   const auto dt = feats.scalar_type();
   TORCH_CHECK_VALUE(dt == at::kFloat || dt == at::kDouble || dt == at::kHalf || dt == at::kBFloat16, op,
                     ": `feats` must be float32/float64/float16/bfloat16, got ", c10::toString(dt));
@@ -333,12 +333,18 @@ inline void check_sparse_conv_inputs(const at::Tensor& feats, const at::Tensor& 
                     " but `feats` is ", c10::toString(dt), "; cast them to one dtype");
   TORCH_CHECK_VALUE(weight.size(1) == feats.size(1), op, ": `weight` is [K, Cin, Cout] = ", weight.sizes(),
                     " but `feats` has ", feats.size(1), " channels");
+  check_same_device(feats, weight, op, "feats", "weight");
+}
+
+inline void check_sparse_conv_inputs(const at::Tensor& feats, const at::Tensor& weight, const PairLists& pairs,
+                                     const SlotLayout& layout, int64_t num_out, int64_t identity_offset,
+                                     const char* op) {
+  check_conv_operands(feats, weight, op);
   const struct { const at::Tensor* t; at::ScalarType dtype; const char* name; } index_args[] = {
       {&pairs.in_idx, at::kInt, "in_idx"},    {&pairs.out_idx, at::kInt, "out_idx"},
       {&pairs.in_ptr, at::kLong, "in_ptr"},   {&pairs.in_pos, at::kInt, "in_pos"},
       {&pairs.out_ptr, at::kLong, "out_ptr"}, {&pairs.out_pos, at::kInt, "out_pos"},
       {&pairs.slot_kernel, at::kLong, "slot_kernel"}};
-  check_same_device(feats, weight, op, "feats", "weight");
   for (const auto& arg : index_args) {
     check_dtype(*arg.t, arg.dtype, op, arg.name);
     check_dim(*arg.t, 1, op, arg.name);
@@ -408,18 +414,9 @@ inline void check_neighbor_table_symmetric(const at::Tensor& nbr, const char* op
 // host_value_checks says so, else by the CUDA kernels as they read them.
 inline void check_submanifold_conv_inputs(const at::Tensor& feats, const at::Tensor& weight, const at::Tensor& nbr,
                                           const char* op) {
-  const auto dt = feats.scalar_type();
-  TORCH_CHECK_VALUE(dt == at::kFloat || dt == at::kDouble || dt == at::kHalf || dt == at::kBFloat16, op,
-                    ": `feats` must be float32/float64/float16/bfloat16, got ", c10::toString(dt));
-  check_dim(feats, 2, op, "feats");
-  check_dim(weight, 3, op, "weight");
-  TORCH_CHECK_VALUE(weight.scalar_type() == dt, op, ": `weight` is ", c10::toString(weight.scalar_type()),
-                    " but `feats` is ", c10::toString(dt), "; cast them to one dtype");
-  TORCH_CHECK_VALUE(weight.size(1) == feats.size(1), op, ": `weight` is [K, Cin, Cout] = ", weight.sizes(),
-                    " but `feats` has ", feats.size(1), " channels");
+  check_conv_operands(feats, weight, op);
   check_dtype(nbr, at::kInt, op, "nbr");
   check_dim(nbr, 2, op, "nbr");
-  check_same_device(feats, weight, op, "feats", "weight");
   check_same_device(feats, nbr, op, "feats", "nbr");
   TORCH_CHECK_VALUE(nbr.size(0) == feats.size(0) && nbr.size(1) == weight.size(0), op,
                     ": `nbr` must be [N, K] = [", feats.size(0), ", ", weight.size(0), "] for feats ", feats.sizes(),

@@ -80,10 +80,15 @@ def test_gradcheck_float64():
     assert torch.autograd.gradcheck(lambda f, w: submanifold_conv(f, w, nbr), (feats.requires_grad_(True), weight))
 
 
-@pytest.mark.parametrize("dtype,channels", [(torch.float32, 3), pytest.param(torch.float16, 16, marks=CUDA)])
+OPCHECK_CASES = [
+    pytest.param("cpu", torch.float32, 3, id="cpu-fp32"),
+    pytest.param("cuda", torch.float32, 3, marks=CUDA, id="cuda-fp32-chunked"),
+    pytest.param("cuda", torch.float16, 16, marks=CUDA, id="cuda-fp16-tensor-cores"),
+]
+
+
+@pytest.mark.parametrize("device,dtype,channels", OPCHECK_CASES)
 def test_opcheck(device, dtype, channels):
-    if device == "cpu" and dtype != torch.float32:
-        pytest.skip("the tensor-core case runs on CUDA")
     coords, feats, *_ = _case("sparse_batch2", device, channels, dtype)
     nbr = build_submanifold_map(coords, 3).neighbors
     weight = torch.randn(27, channels, 16, device=device, dtype=dtype, requires_grad=True)

@@ -22,7 +22,6 @@
 
 #include <algorithm>
 #include <cstdint>
-#include <initializer_list>
 #include <type_traits>
 
 #include "m3net/cuda_launch.cuh"

@@ -1,10 +1,11 @@
 // The one CUDA launch helper of the m3net kernels, and their device-side index check.
 //
 // launch(kernel, blocks, args...) runs kernel<<<blocks, kThreads>>> on the current stream and
-// checks the launch (launch_tiled: any grid and block size); blocks_for(work) covers `work` items at kThreads per block (grid-stride
-// kernels pass a cap). M3NET_DEVICE_CHECK(cond, msg) is the device half of checks.h's value
-// checks: it traps the kernel with `msg` (Python then raises "CUDA error: device-side assert
-// triggered"); set M3NET_CHECK_INDICES=1 for the host-side check that names the offending entry.
+// checks the launch (launch_tiled: any grid and block size); blocks_for(work) covers `work` items
+// at kThreads per block (grid-stride kernels pass a cap). M3NET_DEVICE_CHECK(cond, msg) is the
+// device half of checks.h's value checks: it traps the kernel with `msg` (Python then raises
+// "CUDA error: device-side assert triggered"); set M3NET_CHECK_INDICES=1 for the host-side check
+// that names the offending entry.
 #pragma once
 
 #include <c10/cuda/CUDAException.h>

@@ -321,18 +321,18 @@ def build_submanifold_map(
     num = int(coords.shape[0])
     if kernel_size == 1:
         return identity_map(num, coords.device)
+    centre = kernel_size**3 // 2
     with torch.profiler.record_function("m3net::kernel_map"):
         table = table if table is not None else hash_build(coords)
         nbr = kernel_map_neighbors(table, coords, kernel_size, dilation)
-    centre = kernel_size**3 // 2
 
-    def pack() -> PairLists:
-        kernel_index, in_rows, out_rows, counts = pairs_from_neighbors(nbr, exclude=centre)
-        return pack_pairs(kernel_index, in_rows, out_rows, counts, num, num, identity_offset=centre).pairs
+        def pack() -> PairLists:
+            kernel_index, in_rows, out_rows, counts = pairs_from_neighbors(nbr, exclude=centre)
+            return pack_pairs(kernel_index, in_rows, out_rows, counts, num, num, identity_offset=centre).pairs
 
-    # On CUDA the pairs wait for a layer that needs them (the implicit GEMM reads the table); the
-    # CPU's layers all take the pair GEMM, so its maps pack them now.
-    return KernelMap(num, num, kernel_size**3, centre, pack if coords.is_cuda else pack(), neighbors=nbr)
+        # On CUDA the pairs wait for a layer that needs them (the implicit GEMM reads the table
+        # only); on the CPU every layer takes the pair GEMM, so the map packs them now.
+        return KernelMap(num, num, kernel_size**3, centre, pack if coords.is_cuda else pack(), neighbors=nbr)
 
 
 def downsample_offsets(coords: Tensor, coarse_of_row: Tensor, stride: int) -> Tensor:

@@ -57,11 +57,9 @@ def use_conv_algorithm(name: str) -> Iterator[None]:
         _algorithm = previous
 
 
-def _use_implicit_gemm(feats: Tensor, weight: Tensor, dtype: torch.dtype, kernel_map: KernelMap) -> bool:
-    if kernel_map.neighbors is None:
-        return False
+def _use_implicit_gemm(kernel_map: KernelMap) -> bool:
     # auto: the pair GEMM, the only algorithm whose CUDA kernels have been checked on a card so far.
-    return _algorithm == "implicit-gemm"
+    return kernel_map.neighbors is not None and _algorithm == "implicit-gemm"
 
 
 def _compute_dtype(feats: Tensor, weight: Tensor) -> torch.dtype:
@@ -87,7 +85,7 @@ def sparse_conv(feats: Tensor, weight: Tensor, kernel_map: KernelMap, determinis
     """
     dtype = _compute_dtype(feats, weight)
     m = kernel_map
-    if _use_implicit_gemm(feats, weight, dtype, m):
+    if _use_implicit_gemm(m):
         return submanifold_conv(feats.to(dtype), weight.to(dtype), m.neighbors)
     return torch.ops.m3net.sparse_conv.default(
         feats.to(dtype),
